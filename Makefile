@@ -1,0 +1,32 @@
+# Every target installs what it needs, idempotently, into $(VENV).
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
+JOBS ?= 2
+
+.PHONY: setup train test bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	# torch first, pinned: this takes the CPU build; a bare range would download a CUDA build.
+	$(PIP) install -q "torch==2.13.0"
+	$(PIP) install -q -e ".[test,bench]"
+	rm -f $(VENV)/.installed-* && touch $@
+
+setup: $(STAMP)
+
+# The README's main job: a short training run plus evaluation, on the defaults.
+train: setup
+	$(PY) scripts/train.py experiment=quick
+	$(PY) scripts/evaluate.py --latest outputs/quick
+
+test: setup
+	$(PY) -m pytest -q -n $(JOBS)
+
+bench: setup
+	$(PY) scripts/bench.py all
+
+clean:
+	rm -rf $(VENV)
