@@ -1,0 +1,341 @@
+"""Ensemble Q-network with randomized prior functions (Hoel, Tram, Sjöberg 2020, Sect. II-B, III-E).
+
+Member ``k`` computes ``Q_k(s, ·) = f(s; θ_k) + β · p(s; θ̂_k)`` where ``f`` is trainable and ``p``
+(the *prior*) has the same architecture, is randomly initialised and then frozen. All ``K`` members
+are evaluated together from stacked weights ``[K, in, out]`` with :func:`torch.baddbmm` — there is no
+Python loop over members.
+
+Architecture (paper Sect. III-E, Fig. 4), per member:
+
+* each of the 4 vehicle slots (6 features) goes through the *same* dense layers 6→32→16 (ReLU) —
+  equivalent to the paper's 1-D convolutions (32 filters of size/stride 6, then 16 filters of size 1);
+* the ego features (3) go through a dense layer 3→16 (ReLU);
+* ``[ego, slot1, slot2, slot3, slot4]`` are concatenated **in slot order** (16·5 = 80; no pooling,
+  because action "follow car j" refers to slot j), then a joint dense layer 80→64 (ReLU);
+* a linear dueling head: ``Q = V + (A − mean_a A)`` (mean over all actions, per sample).
+
+Two explicit modes of :meth:`EnsembleQNetwork.forward` (never guessed from a shape):
+
+* acting, ``member_aligned=False``: ``observation [*B, 27] → [*B, K, A]``, every member on the same state;
+* training, ``member_aligned=True``: ``observation [K, *M, 27] → [K, *M, A]``, row ``k`` through member
+  ``k`` only.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+
+__all__ = [
+    "EnsembleLinear",
+    "EnsembleQNetwork",
+    "EnsembleQNetworkMode",
+    "make_ensemble_value_module",
+]
+
+# Same values as the env's constants (not imported on purpose: modules do not depend on envs/).
+N_ACTIONS = 6
+EGO_DIM = 3
+N_SLOTS = 4
+SLOT_DIM = 6
+
+
+def _check_positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return value
+
+
+class EnsembleLinear(nn.Module):
+    """``K`` independent linear layers evaluated in one :func:`torch.baddbmm`.
+
+    ``weight`` is ``[K, in, out]`` and ``bias`` is ``[K, 1, out]``; member ``k`` is initialised like
+    :class:`torch.nn.Linear` (``U(-1/√in, 1/√in)`` for weight and bias), independently per member,
+    from the global torch RNG.
+
+    With ``frozen=True`` the weights are registered as *buffers* (not parameters): they are saved in
+    ``state_dict`` and moved by ``.to()``, but never returned by ``parameters()`` and so never reach an
+    optimiser. This is how the randomized prior functions are stored.
+
+    Input ``x_KNI`` ``[K, N, in]`` → output ``[K, N, out]``.
+
+    >>> layer = EnsembleLinear(3, 5, 2)
+    >>> layer(torch.zeros(3, 7, 5)).shape
+    torch.Size([3, 7, 2])
+    >>> len(list(EnsembleLinear(3, 5, 2, frozen=True).parameters()))
+    0
+    """
+
+    def __init__(
+        self,
+        num_members: int,
+        in_features: int,
+        out_features: int,
+        *,
+        frozen: bool = False,
+        device=None,
+        dtype=None,
+    ) -> None:
+        super().__init__()
+        self.num_members = _check_positive_int("num_members", num_members)
+        self.in_features = _check_positive_int("in_features", in_features)
+        self.out_features = _check_positive_int("out_features", out_features)
+        self.frozen = bool(frozen)
+        factory = {"device": device, "dtype": dtype}
+        weight = torch.empty(num_members, in_features, out_features, **factory)
+        bias = torch.empty(num_members, 1, out_features, **factory)
+        bound = 1.0 / math.sqrt(in_features)
+        with torch.no_grad():
+            weight.uniform_(-bound, bound)
+            bias.uniform_(-bound, bound)
+        if self.frozen:
+            self.register_buffer("weight", weight)
+            self.register_buffer("bias", bias)
+        else:
+            self.weight = nn.Parameter(weight)
+            self.bias = nn.Parameter(bias)
+
+    def forward(self, x_KNI: Tensor) -> Tensor:
+        if x_KNI.dim() != 3 or x_KNI.shape[0] != self.num_members:
+            raise ValueError(
+                f"EnsembleLinear expects input [K={self.num_members}, N, {self.in_features}], "
+                f"got {tuple(x_KNI.shape)}"
+            )
+        return torch.baddbmm(self.bias, x_KNI, self.weight)
+
+    def extra_repr(self) -> str:
+        return (
+            f"num_members={self.num_members}, in_features={self.in_features}, "
+            f"out_features={self.out_features}, frozen={self.frozen}"
+        )
+
+
+class _EnsembleTrunk(nn.Module):
+    """One network (``f`` or ``p``) for all K members: slot layers, ego layer, joint layer, head."""
+
+    def __init__(
+        self,
+        *,
+        num_members: int,
+        n_actions: int,
+        ego_dim: int,
+        n_slots: int,
+        slot_dim: int,
+        slot_hidden: Sequence[int],
+        ego_hidden: int,
+        joint_hidden: int,
+        dueling: bool,
+        frozen: bool,
+    ) -> None:
+        super().__init__()
+        K = num_members
+        self.n_actions = n_actions
+        self.ego_dim = ego_dim
+        self.n_slots = n_slots
+        self.slot_dim = slot_dim
+        self.dueling = dueling
+        slot_layers = []
+        width = slot_dim
+        for h in slot_hidden:
+            slot_layers.append(EnsembleLinear(K, width, h, frozen=frozen))
+            width = h
+        self.slot_layers = nn.ModuleList(slot_layers)
+        self.ego_layer = EnsembleLinear(K, ego_dim, ego_hidden, frozen=frozen)
+        self.joint_layer = EnsembleLinear(K, ego_hidden + n_slots * width, joint_hidden, frozen=frozen)
+        # One head matmul: column 0 is V(s) (dueling), the remaining n_actions columns are A(s, ·).
+        self.head = EnsembleLinear(K, joint_hidden, n_actions + int(dueling), frozen=frozen)
+
+    def forward(self, obs_KNO: Tensor) -> Tensor:
+        K, N, _ = obs_KNO.shape
+        ego_KNE = obs_KNO[..., : self.ego_dim]
+        # [K, N, n_slots*slot_dim] -> [K, N*n_slots, slot_dim]: every slot through the same weights.
+        slots_KSD = obs_KNO[..., self.ego_dim :].reshape(K, N * self.n_slots, self.slot_dim)
+        for layer in self.slot_layers:
+            slots_KSD = torch.relu(layer(slots_KSD))
+        # Back to [K, N, n_slots*hidden], slot order preserved (slot1 features first).
+        slots_KNH = slots_KSD.reshape(K, N, -1)
+        ego_KNH = torch.relu(self.ego_layer(ego_KNE))
+        joint_KNH = torch.relu(self.joint_layer(torch.cat([ego_KNH, slots_KNH], dim=-1)))
+        out_KNH = self.head(joint_KNH)
+        if not self.dueling:
+            return out_KNH
+        v_KN1, a_KNA = out_KNH[..., :1], out_KNH[..., 1:]
+        return v_KN1 + a_KNA - a_KNA.mean(dim=-1, keepdim=True)
+
+
+class EnsembleQNetwork(nn.Module):
+    """K-member ensemble Q-network with randomized prior functions, all members batched.
+
+    ``Q_k(s, ·) = f(s; θ_k) + prior_scale · p(s; θ̂_k)``. ``f``'s weights are parameters
+    (``net.f``); ``p``'s weights are frozen buffers (``net.prior``): in ``state_dict`` (checkpoints
+    and target-network copies carry them), never in ``parameters()``, never updated. The prior is part
+    of every output (acting and targets alike). With ``prior_scale == 0`` no prior is built at all
+    (``net.prior is None``); ``num_members=1, prior_scale=0`` is the plain DQN network.
+
+    Args (keyword-only; defaults are the paper's):
+        num_members: K (Table II: 10).
+        prior_scale: β (Table II: 1), ``>= 0``.
+        n_actions: number of learned actions (6; the fallback is not a learned action).
+        ego_dim, n_slots, slot_dim: observation layout ``ego_dim + n_slots * slot_dim`` (3 + 4·6 = 27).
+        slot_hidden: widths of the shared per-vehicle layers ((32, 16), the paper's two 1-D convs).
+        ego_hidden: width of the ego dense layer (16).
+        joint_hidden: width of the joint dense layer (64).
+        dueling: dueling head ``V + (A − mean_a A)`` (True).
+
+    Forward:
+        ``forward(observation, *, member_aligned=False)``
+
+        * ``member_aligned=False`` (acting): ``observation [*B, 27]`` → ``q_BKA [*B, K, n_actions]``;
+        * ``member_aligned=True`` (training): ``observation [K, *M, 27]`` → ``q_KMA [K, *M, n_actions]``,
+          row ``k`` through member ``k`` only (``ValueError`` if the leading dim is not ``K``).
+
+    >>> net = EnsembleQNetwork(num_members=10)
+    >>> net(torch.zeros(27)).shape
+    torch.Size([10, 6])
+    >>> net(torch.zeros(5, 27)).shape
+    torch.Size([5, 10, 6])
+    >>> net(torch.zeros(10, 32, 27), member_aligned=True).shape
+    torch.Size([10, 32, 6])
+    >>> sum(p.numel() for p in net.parameters()) == sum(b.numel() for b in net.prior.buffers())
+    True
+    """
+
+    def __init__(
+        self,
+        *,
+        num_members: int = 10,
+        prior_scale: float = 1.0,
+        n_actions: int = N_ACTIONS,
+        ego_dim: int = EGO_DIM,
+        n_slots: int = N_SLOTS,
+        slot_dim: int = SLOT_DIM,
+        slot_hidden: Sequence[int] = (32, 16),
+        ego_hidden: int = 16,
+        joint_hidden: int = 64,
+        dueling: bool = True,
+    ) -> None:
+        super().__init__()
+        _check_positive_int("num_members", num_members)
+        _check_positive_int("n_actions", n_actions)
+        _check_positive_int("ego_dim", ego_dim)
+        _check_positive_int("n_slots", n_slots)
+        _check_positive_int("slot_dim", slot_dim)
+        _check_positive_int("ego_hidden", ego_hidden)
+        _check_positive_int("joint_hidden", joint_hidden)
+        slot_hidden = tuple(slot_hidden)
+        if len(slot_hidden) == 0:
+            raise ValueError(f"slot_hidden must have at least one layer, got {slot_hidden!r}")
+        for i, h in enumerate(slot_hidden):
+            _check_positive_int(f"slot_hidden[{i}]", h)
+        try:
+            prior_scale = float(prior_scale)
+        except (TypeError, ValueError):
+            raise ValueError(f"prior_scale must be a float >= 0, got {prior_scale!r}") from None
+        if not (prior_scale >= 0.0 and math.isfinite(prior_scale)):
+            raise ValueError(f"prior_scale must be a finite float >= 0, got {prior_scale!r}")
+
+        self.num_members = num_members
+        self.prior_scale = prior_scale
+        self.n_actions = n_actions
+        self.ego_dim = ego_dim
+        self.n_slots = n_slots
+        self.slot_dim = slot_dim
+        self.obs_dim = ego_dim + n_slots * slot_dim
+        self.dueling = bool(dueling)
+        arch = dict(
+            num_members=num_members,
+            n_actions=n_actions,
+            ego_dim=ego_dim,
+            n_slots=n_slots,
+            slot_dim=slot_dim,
+            slot_hidden=slot_hidden,
+            ego_hidden=ego_hidden,
+            joint_hidden=joint_hidden,
+            dueling=self.dueling,
+        )
+        self.f = _EnsembleTrunk(**arch, frozen=False)
+        self.prior = _EnsembleTrunk(**arch, frozen=True) if prior_scale > 0.0 else None
+
+    def _q_KNA(self, obs_KNO: Tensor) -> Tensor:
+        q_KNA = self.f(obs_KNO)
+        if self.prior is not None:
+            with torch.no_grad():
+                p_KNA = self.prior(obs_KNO)
+            q_KNA = q_KNA + self.prior_scale * p_KNA
+        return q_KNA
+
+    def forward(self, observation: Tensor, *, member_aligned: bool = False) -> Tensor:
+        K, O = self.num_members, self.obs_dim
+        if observation.shape[-1:] != (O,):
+            raise ValueError(f"observation must have last dim {O}, got shape {tuple(observation.shape)}")
+        if member_aligned:
+            if observation.dim() < 2 or observation.shape[0] != K:
+                raise ValueError(
+                    f"member_aligned=True expects observation [K={K}, *M, {O}] (row k for member k), "
+                    f"got shape {tuple(observation.shape)}"
+                )
+            batch_M = observation.shape[1:-1]
+            q_KNA = self._q_KNA(observation.reshape(K, -1, O))
+            return q_KNA.reshape(K, *batch_M, self.n_actions)
+        batch_B = observation.shape[:-1]
+        obs_NO = observation.reshape(-1, O)
+        q_KNA = self._q_KNA(obs_NO.unsqueeze(0).expand(K, *obs_NO.shape))
+        return q_KNA.transpose(0, 1).reshape(*batch_B, K, self.n_actions)
+
+    def extra_repr(self) -> str:
+        return f"num_members={self.num_members}, prior_scale={self.prior_scale}, n_actions={self.n_actions}"
+
+
+class EnsembleQNetworkMode(nn.Module):
+    """Binds an :class:`EnsembleQNetwork` to one mode: ``forward(obs) = net(obs, member_aligned=...)``.
+
+    Holds ``net`` as a submodule, so two wrappers around one net share its parameters.
+
+    >>> net = EnsembleQNetwork(num_members=2)
+    >>> EnsembleQNetworkMode(net, member_aligned=True)(torch.zeros(2, 4, 27)).shape
+    torch.Size([2, 4, 6])
+    """
+
+    def __init__(self, net: EnsembleQNetwork, *, member_aligned: bool) -> None:
+        super().__init__()
+        self.net = net
+        self.member_aligned = bool(member_aligned)
+
+    def forward(self, observation: Tensor) -> Tensor:
+        return self.net(observation, member_aligned=self.member_aligned)
+
+    def extra_repr(self) -> str:
+        return f"member_aligned={self.member_aligned}"
+
+
+def make_ensemble_value_module(
+    net: EnsembleQNetwork,
+    *,
+    member_aligned: bool,
+    observation_key="observation",
+    action_value_key="action_value",
+) -> TensorDictModule:
+    """Wrap ``net`` in a :class:`~tensordict.nn.TensorDictModule` in the given mode.
+
+    Reads ``observation_key`` (``[*B, 27]`` acting / ``[K, *M, 27]`` member-aligned), writes
+    ``action_value_key`` (``[*B, K, A]`` / ``[K, *M, A]``). Modules built from one ``net`` share its
+    parameters (e.g. an acting module for the collector and a member-aligned one for the loss).
+
+    >>> from tensordict import TensorDict
+    >>> net = EnsembleQNetwork(num_members=3)
+    >>> module = make_ensemble_value_module(net, member_aligned=False)
+    >>> module(TensorDict(observation=torch.zeros(4, 27), batch_size=[4]))["action_value"].shape
+    torch.Size([4, 3, 6])
+    >>> train = make_ensemble_value_module(net, member_aligned=True)
+    >>> train(TensorDict(observation=torch.zeros(3, 8, 27), batch_size=[3, 8]))["action_value"].shape
+    torch.Size([3, 8, 6])
+    """
+    return TensorDictModule(
+        EnsembleQNetworkMode(net, member_aligned=member_aligned),
+        in_keys=[observation_key],
+        out_keys=[action_value_key],
+    )
