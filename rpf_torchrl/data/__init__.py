@@ -1,1 +1,10 @@
-"""data."""
+"""Replay: the bootstrapped shared-storage replay buffer and its member-aligned sampler."""
+
+from rpf_torchrl.data.bootstrap import (
+    MASK_KEY,
+    BootstrapReplayBuffer,
+    BootstrapSampler,
+    make_bootstrap_replay_buffer,
+)
+
+__all__ = ["MASK_KEY", "BootstrapReplayBuffer", "BootstrapSampler", "make_bootstrap_replay_buffer"]

@@ -1,0 +1,400 @@
+"""Bootstrapped experience replay for the ensemble RPF agent (Hoel, Tram, Sjöberg 2020, Alg. 1, III-G).
+
+Algorithm 1 gives every ensemble member ``k`` its own replay memory ``m_k``: each new experience is
+added to ``m_k`` with probability ``p_add``, and member ``k`` trains on mini-batches drawn uniformly
+from ``m_k``. As the paper notes, this can be done with negligibly more memory than one shared buffer;
+:class:`BootstrapReplayBuffer` does exactly that:
+
+* **one** shared :class:`~torchrl.data.LazyTensorStorage` holds every transition once, together with
+  a ``bootstrap_mask`` ``[K]`` bool drawn ``~ Bernoulli(p_add)`` per member at :meth:`extend` time
+  (``mask[k]`` is "this transition is in ``m_k``"); the mask is the only memory beyond a plain buffer;
+* :class:`BootstrapSampler` (a TorchRL :class:`~torchrl.data.replay_buffers.Sampler`) returns a
+  *member-aligned* index ``[K, M]`` whose row ``k`` is ``M`` i.i.d. uniform draws (with replacement)
+  from member ``k``'s transitions, by vectorised rejection sampling — the cost does not depend on the
+  number of stored transitions;
+* the last transition of an episode that ended by the time limit (``("next", "truncated")`` True and
+  ``("next", "terminated")`` False) is not stored (paper Sect. III-G), see :meth:`BootstrapReplayBuffer.extend`.
+
+Keys read at :meth:`~BootstrapReplayBuffer.extend` (``[N]`` or any ``[*B]`` batch, flattened to
+``[N]``): ``("next", "truncated")`` ``[*B, 1]`` bool and ``("next", "terminated")`` ``[*B, 1]`` bool
+(only with ``drop_truncated=True``; both optional); every other key is stored untouched.
+Keys written: ``bootstrap_mask`` ``[N, K]`` bool (storage), ``index`` (TorchRL's storage index).
+:meth:`~BootstrapReplayBuffer.sample` returns a TensorDict of batch ``[K, M]`` with every stored key
+(e.g. ``observation`` ``[K, M, 27]``), ``bootstrap_mask`` ``[K, M, K]`` and ``index`` ``[K, M]``
+(int64 storage indices).
+
+Reproducibility: two ``torch.Generator`` s, both derived from ``seed`` — the buffer's generator
+(TorchRL's ``generator=``, used by the sampler) and the sampler's mask generator. Neither touches the
+global RNG. Both states are saved by :meth:`~torchrl.data.ReplayBuffer.dumps` /
+:meth:`~torchrl.data.ReplayBuffer.state_dict`, so a restored buffer continues exactly where the
+original would have.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.data.replay_buffers.storages import Storage
+
+__all__ = ["BootstrapSampler", "BootstrapReplayBuffer", "make_bootstrap_replay_buffer"]
+
+MASK_KEY = "bootstrap_mask"
+
+
+def _check_int(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_p_add(value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0.0 < value <= 1.0):
+        raise ValueError(f"p_add must be a float in (0, 1], got {value!r}")
+    return float(value)
+
+
+def _new_generator(seed: int | None) -> torch.Generator:
+    g = torch.Generator()
+    if seed is None:
+        g.seed()  # non-deterministic, from the OS; never the global torch RNG
+    else:
+        g.manual_seed(int(seed))
+    return g
+
+
+class BootstrapSampler(Sampler):
+    """Member-aligned bootstrap sampler: row ``k`` of an ``[K, M]`` index is drawn from member ``k``'s subset.
+
+    Member ``k``'s subset is the set of filled storage slots ``i`` with ``storage[mask_key][i, k]``
+    True. :meth:`sample` uses rejection sampling, vectorised over members: draw ``C`` uniform
+    candidate slots per member (``C`` fixed by ``batch_size`` and ``p_add`` only, see
+    :meth:`candidates_per_member`), keep those in the member's subset, take the first ``M`` per row.
+    Kept candidates of an i.i.d. uniform stream are i.i.d. uniform on the subset, so every row is
+    ``M`` uniform draws with replacement from ``m_k``. Rows still short (rare: ``C`` is ``M/p_add``
+    plus four binomial standard deviations) are redrawn, only for those rows. After ``max_rounds``
+    unlucky rounds the sampler checks the member's subset exactly (one O(N) pass, only then), raises
+    if it is empty and otherwise completes the row exactly. No work grows with the storage size in
+    the normal path: :attr:`last_num_candidates` reports the number of candidates drawn.
+
+    The sampler also owns the bootstrap masks' generator: :meth:`draw_masks` returns the ``[N, K]``
+    Bernoulli(``p_add``) masks for ``N`` new transitions (the replay buffer stores them). Its state is
+    part of :meth:`state_dict` / :meth:`dumps`.
+
+    Keyword Args:
+        num_members (int): K, ensemble size (>= 1). Default 10 (paper, Table II).
+        p_add (float): probability that a transition is added to each member's memory, in (0, 1].
+            Default 0.5 (Table II). With 1 every mask is all True (the DQN baseline).
+        mask_key (NestedKey): storage key of the mask. Default ``"bootstrap_mask"``.
+        mask_seed (int, optional): seed of the mask generator. ``None``: seeded from the OS.
+        max_rounds (int): rejection rounds before the exact fallback. Default 8.
+
+    >>> from tensordict import TensorDict
+    >>> from torchrl.data import LazyTensorStorage
+    >>> storage = LazyTensorStorage(100)
+    >>> sampler = BootstrapSampler(num_members=3, p_add=0.5, mask_seed=0)
+    >>> storage.set(torch.arange(50), TensorDict(bootstrap_mask=sampler.draw_masks(50), batch_size=[50]))
+    >>> sampler._rng = torch.Generator().manual_seed(0)
+    >>> index, info = sampler.sample(storage, 8)
+    >>> index.shape
+    torch.Size([3, 8])
+    >>> bool(storage.get(index)["bootstrap_mask"].diagonal(dim1=0, dim2=2).all())  # row k in m_k
+    True
+    """
+
+    def __init__(
+        self,
+        *,
+        num_members: int = 10,
+        p_add: float = 0.5,
+        mask_key: NestedKey = MASK_KEY,
+        mask_seed: int | None = None,
+        max_rounds: int = 8,
+    ) -> None:
+        self.num_members = _check_int("num_members", num_members, 1)
+        self.p_add = _check_p_add(p_add)
+        self.mask_key = mask_key
+        self.max_rounds = _check_int("max_rounds", max_rounds, 1)
+        self._mask_rng = _new_generator(mask_seed)
+        self.last_num_candidates = 0
+        self.last_num_rounds = 0
+        self.last_used_fallback = False
+
+    # ------------------------------------------------------------------ masks
+    def draw_masks(self, n: int) -> torch.Tensor:
+        """``[n, K]`` bool, i.i.d. Bernoulli(``p_add``), from the sampler's own mask generator."""
+        return torch.rand(n, self.num_members, generator=self._mask_rng) < self.p_add
+
+    # --------------------------------------------------------------- sampling
+    def candidates_per_member(self, batch_size: int) -> int:
+        """Candidates drawn per member in the first round: ``⌈(M + 4·√(M(1−p))) / p⌉``.
+
+        The number of hits is ~ Binomial(C, p_add); this C puts ``M`` about four standard deviations
+        below its mean, so a second round is needed for roughly one row in several thousand. It
+        depends only on ``M`` and ``p_add``, never on the storage size.
+        """
+        p = self.p_add
+        return int(math.ceil((batch_size + 4.0 * math.sqrt(batch_size * (1.0 - p))) / p))
+
+    @staticmethod
+    def _mask_tensor(storage: Storage, key: NestedKey) -> torch.Tensor:
+        # The full [capacity, K] mask tensor of a tensor storage (a view, no copy); only the rows of
+        # the candidates are ever read from it.
+        data = getattr(storage, "_storage", None)
+        if not isinstance(data, TensorDictBase):
+            raise TypeError(
+                f"BootstrapSampler needs a TensorDict tensor storage (e.g. LazyTensorStorage), got {type(storage).__name__}"
+            )
+        if key not in data.keys(include_nested=True):
+            raise KeyError(
+                f"storage has no {key!r} entry: fill it through BootstrapReplayBuffer.extend, which draws the masks"
+            )
+        return data.get(key)
+
+    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        n = len(storage)
+        if n == 0:
+            raise RuntimeError("Cannot sample from an empty BootstrapReplayBuffer.")
+        K, M = self.num_members, int(batch_size)
+        mask = self._mask_tensor(storage, self.mask_key)
+        if mask.shape[-1] != K:
+            raise ValueError(
+                f"stored {self.mask_key!r} has {mask.shape[-1]} members but the sampler has num_members={K}"
+            )
+        mask_flat = mask.reshape(-1)  # [capacity * K]; slot i, member k at i*K + k
+        g = self._rng
+        C = self.candidates_per_member(M)
+        member = torch.arange(K).unsqueeze(1)  # [K, 1]
+
+        # Round 1, all members at once: C candidates per member, hits first (stable sort), keep M.
+        cand = torch.randint(n, (K, C), generator=g)
+        hit = mask_flat[cand * K + member]
+        num_hits = hit.sum(1)
+        order = torch.sort((~hit).to(torch.uint8), dim=1, stable=True).indices[:, :M]
+        self.last_num_candidates, self.last_num_rounds, self.last_used_fallback = K * C, 1, False
+        if bool((num_hits >= M).all()):
+            return cand.gather(1, order), {}
+        return self._complete_rows(mask, mask_flat, n, M, C, cand, hit, num_hits), {}
+
+    def _complete_rows(self, mask, mask_flat, n, M, C, cand, hit, num_hits) -> torch.Tensor:
+        # Slow path (rare): rows with fewer than M hits keep their hits, in order, then get more rounds.
+        K, g = self.num_members, self._rng
+        index = torch.zeros(K, M, dtype=torch.long)
+        filled = torch.zeros(K, dtype=torch.long)
+
+        def place(rows: torch.Tensor, cand: torch.Tensor, hit: torch.Tensor) -> None:
+            rank = filled[rows].unsqueeze(1) + hit.cumsum(1) - 1
+            take = hit & (rank < M)
+            r, c = take.nonzero(as_tuple=True)
+            index[rows[r], rank[r, c]] = cand[r, c]
+            filled[rows] = torch.clamp(filled[rows] + hit.sum(1), max=M)
+
+        place(torch.arange(K), cand, hit)
+        for _ in range(self.max_rounds - 1):
+            rows = (filled < M).nonzero(as_tuple=True)[0]
+            if rows.numel() == 0:
+                return index
+            cand = torch.randint(n, (rows.numel(), C), generator=g)
+            place(rows, cand, mask_flat[cand * K + rows.unsqueeze(1)])
+            self.last_num_candidates += rows.numel() * C
+            self.last_num_rounds += 1
+        rows = (filled < M).nonzero(as_tuple=True)[0]
+        for k in rows.tolist():  # exact fallback: only a member with (almost) no transitions gets here
+            self.last_used_fallback = True
+            members_k = mask[:n, k].nonzero(as_tuple=True)[0]
+            if members_k.numel() == 0:
+                raise RuntimeError(
+                    f"ensemble member {k} has no transitions in the replay buffer (size {n}, "
+                    f"p_add={self.p_add}); add more data before sampling"
+                )
+            need = M - int(filled[k])
+            draw = torch.randint(members_k.numel(), (need,), generator=g)
+            index[k, int(filled[k]) :] = members_k[draw]
+            filled[k] = M
+        return index
+
+    # ------------------------------------------------------------ TorchRL API
+    def _empty(self) -> None:
+        # The masks live in the storage and are emptied with it; the generator keeps running.
+        return
+
+    def state_dict(self) -> dict[str, Any]:
+        return OrderedDict(
+            num_members=self.num_members,
+            p_add=self.p_add,
+            mask_rng_state=self._mask_rng.get_state().clone(),
+        )
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if int(state_dict["num_members"]) != self.num_members or float(state_dict["p_add"]) != self.p_add:
+            raise ValueError(
+                f"sampler state has num_members={state_dict['num_members']}, p_add={state_dict['p_add']}; "
+                f"this sampler has num_members={self.num_members}, p_add={self.p_add}"
+            )
+        self._mask_rng.set_state(torch.as_tensor(state_dict["mask_rng_state"], dtype=torch.uint8).clone())
+
+    def dumps(self, path) -> None:
+        path = Path(path)
+        path.mkdir(exist_ok=True, parents=True)
+        torch.save(dict(self.state_dict()), path / "bootstrap_sampler.pt")
+
+    def loads(self, path) -> None:
+        self.load_state_dict(torch.load(Path(path) / "bootstrap_sampler.pt", weights_only=True))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(num_members={self.num_members}, p_add={self.p_add})"
+
+
+class BootstrapReplayBuffer(TensorDictReplayBuffer):
+    """Shared-storage bootstrapped replay memory; :meth:`sample` returns a member-aligned ``[K, M]`` batch.
+
+    See the module docstring for the keys. ``rb.sample()`` row ``k`` holds ``batch_size`` transitions
+    drawn uniformly with replacement from member ``k``'s memory ``m_k`` (transitions whose
+    ``bootstrap_mask[k]`` is True), plus their storage ``index`` ``[K, M]``.
+
+    Keyword Args:
+        capacity (int): storage size (>= 1), shared by all members. Default 500_000 (Table II). When
+            full, the oldest transition (and its mask) is overwritten.
+        num_members (int): K (>= 1). Default 10.
+        p_add (float): in (0, 1]. Default 0.5. ``p_add=1`` (masks all True) with ``num_members=1``
+            is the DQN baseline's plain uniform replay.
+        batch_size (int): M, per-member mini-batch (>= 1). Default 32.
+        seed (int, optional): seeds both generators (sampling and masks). ``None``: from the OS.
+        drop_truncated (bool): do not store time-limit transitions (``truncated & ~terminated``),
+            paper Sect. III-G. Default True.
+        truncated_key, terminated_key (NestedKey): where those flags are read.
+            Defaults ``("next", "truncated")``, ``("next", "terminated")``.
+        storage (Storage, optional): replaces the default ``LazyTensorStorage(capacity)`` (must be a
+            TensorDict tensor storage, e.g. ``LazyMemmapStorage``).
+        **kwargs: forwarded to :class:`~torchrl.data.TensorDictReplayBuffer` (e.g. ``transform``).
+
+    >>> from tensordict import TensorDict
+    >>> rb = BootstrapReplayBuffer(capacity=1000, num_members=4, batch_size=8, seed=0)
+    >>> td = TensorDict({"observation": torch.randn(100, 27),
+    ...                  ("next", "truncated"): torch.zeros(100, 1, dtype=torch.bool),
+    ...                  ("next", "terminated"): torch.zeros(100, 1, dtype=torch.bool)}, [100])
+    >>> td["next", "truncated"][-1] = True  # a timeout: not stored
+    >>> rb.extend(td).shape
+    torch.Size([99])
+    >>> batch = rb.sample()
+    >>> batch.batch_size, batch["observation"].shape, batch["index"].shape
+    (torch.Size([4, 8]), torch.Size([4, 8, 27]), torch.Size([4, 8]))
+    """
+
+    def __init__(
+        self,
+        *,
+        capacity: int = 500_000,
+        num_members: int = 10,
+        p_add: float = 0.5,
+        batch_size: int = 32,
+        seed: int | None = None,
+        drop_truncated: bool = True,
+        truncated_key: NestedKey = ("next", "truncated"),
+        terminated_key: NestedKey = ("next", "terminated"),
+        storage: Storage | None = None,
+        **kwargs,
+    ) -> None:
+        capacity = _check_int("capacity", capacity, 1)
+        num_members = _check_int("num_members", num_members, 1)
+        p_add = _check_p_add(p_add)
+        batch_size = _check_int("batch_size", batch_size, 1)
+        for forbidden in ("sampler", "generator", "writer"):
+            if forbidden in kwargs:
+                raise TypeError(f"BootstrapReplayBuffer builds its own {forbidden}; do not pass {forbidden}=")
+        if seed is None:
+            sample_seed = mask_seed = None
+        else:
+            seeds = torch.randint(0, 2**62, (2,), generator=_new_generator(seed)).tolist()
+            sample_seed, mask_seed = seeds
+        self.seed = seed
+        self.capacity = capacity
+        self.num_members = num_members
+        self.p_add = p_add
+        self.drop_truncated = bool(drop_truncated)
+        self.truncated_key = truncated_key
+        self.terminated_key = terminated_key
+        sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed)
+        super().__init__(
+            storage=storage if storage is not None else LazyTensorStorage(capacity),
+            sampler=sampler,
+            batch_size=batch_size,
+            generator=_new_generator(sample_seed),
+            **kwargs,
+        )
+
+    def _drop_timeouts(self, data: TensorDictBase) -> TensorDictBase:
+        """Remove ``truncated & ~terminated`` rows, vectorised (one boolean index over the batch)."""
+        truncated = data.get(self.truncated_key, None)
+        if truncated is None:
+            return data
+        drop = truncated.reshape(data.shape[0], -1).any(-1)
+        terminated = data.get(self.terminated_key, None)
+        if terminated is not None:
+            drop = drop & ~terminated.reshape(data.shape[0], -1).any(-1)
+        if bool(drop.any()):
+            return data[~drop]
+        return data
+
+    def extend(self, tensordicts: TensorDictBase, *, update_priority: bool | None = None) -> torch.Tensor:
+        """Store a batch of transitions, each with a fresh ``bootstrap_mask`` ``[K]``.
+
+        A batch with several dims (e.g. a collector's ``[B, T]``) is flattened to ``[B*T]``. With
+        ``drop_truncated=True`` the transitions with ``truncated`` True and ``terminated`` False (the
+        last step of a timed-out episode) are removed first — one vectorised boolean index, no loop.
+        A ``bootstrap_mask`` already present in the input is replaced. The input is not modified.
+
+        Returns:
+            the storage indices written, ``[N_kept]``.
+        """
+        if not isinstance(tensordicts, TensorDictBase):
+            raise TypeError(f"{type(self).__name__}.extend expects a TensorDict, got {type(tensordicts).__name__}")
+        data = tensordicts.reshape(-1) if tensordicts.ndim != 1 else tensordicts
+        if self.drop_truncated:
+            data = self._drop_timeouts(data)
+        n = data.shape[0]
+        if n == 0:
+            return torch.zeros(0, dtype=torch.long)
+        data = data.copy()  # shallow: our keys ("bootstrap_mask", "index") never land in the caller's td
+        data.set(self._sampler.mask_key, self._sampler.draw_masks(n))
+        return super().extend(data, update_priority=False)
+
+    def add(self, data: TensorDictBase) -> int:
+        """Store one transition (batch ``[]``); same rules as :meth:`extend`. Returns its index or -1 if dropped."""
+        index = self.extend(data.unsqueeze(0))
+        return int(index[0]) if index.numel() else -1
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(size={len(self)}, capacity={self.capacity}, num_members={self.num_members}, "
+            f"p_add={self.p_add}, batch_size={self.batch_size}, drop_truncated={self.drop_truncated})"
+        )
+
+
+def make_bootstrap_replay_buffer(
+    *,
+    capacity: int = 500_000,
+    num_members: int = 10,
+    p_add: float = 0.5,
+    batch_size: int = 32,
+    seed: int | None = None,
+    drop_truncated: bool = True,
+    **kwargs,
+) -> BootstrapReplayBuffer:
+    """Factory with the paper's defaults (Table II); see :class:`BootstrapReplayBuffer`."""
+    return BootstrapReplayBuffer(
+        capacity=capacity,
+        num_members=num_members,
+        p_add=p_add,
+        batch_size=batch_size,
+        seed=seed,
+        drop_truncated=drop_truncated,
+        **kwargs,
+    )
