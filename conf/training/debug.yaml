@@ -1,0 +1,16 @@
+# A tiny run for the tests: seconds, not hours.
+defaults:
+  - base_training          # the schema (rpf_torchrl.config.TrainingConfig)
+  - _self_
+
+total_steps: 600           # environment steps of the run
+num_envs: 2                # environments stepped together
+steps_per_collect: 25      # steps per environment in one collector batch
+learning_starts: 100       # updates begin after this many steps
+replay_capacity: 2000      # replay memory size
+updates_per_step: 1.0      # updates per environment step
+checkpoint_interval: 200   # steps between checkpoints
+resume: true               # continue from an existing checkpoint
+stop_after_steps: null     # stop early as if killed (tests)
+num_threads: 1             # torch threads
+device: cpu                # torch device

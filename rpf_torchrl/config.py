@@ -1,0 +1,234 @@
+"""Dataclass schemas of every config group, registered in Hydra's ConfigStore.
+
+The yaml files under ``conf/`` fill these schemas; OmegaConf checks the types at
+compose time, and :func:`to_config` (called by :func:`rpf_torchrl.train.train`
+before anything is built) runs each dataclass' ``__post_init__``, which checks
+the ranges and names the offending key, e.g. ``agent.p_add=1.5 is outside (0, 1]``.
+
+Groups: ``env`` (:class:`~rpf_torchrl.envs.IntersectionConfig`), ``agent``
+(:class:`AgentConfig`: ``rpf`` or ``dqn``), ``training`` (:class:`TrainingConfig`),
+``evaluation`` (:class:`EvaluationConfig`), ``logger`` (:class:`LoggerConfig`).
+
+>>> from rpf_torchrl.config import AgentConfig
+>>> AgentConfig(p_add=0.0)
+Traceback (most recent call last):
+...
+ValueError: agent.p_add=0.0 is outside (0, 1]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, List, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+from rpf_torchrl.envs.config import IntersectionConfig
+
+AGENTS = ("rpf", "dqn")
+EXPLORATIONS = ("thompson", "egreedy")
+LOGGERS = ("csv", "tensorboard", "none")
+
+
+def _check(cond: bool, key: str, value: Any, allowed: str) -> None:
+    if not cond:
+        raise ValueError(f"{key}={value!r} is outside {allowed}")
+
+
+@dataclass
+class NetworkConfig:
+    """The paper's Fig. 4 network (shared per-vehicle layers, ego dense, joint dense, dueling head)."""
+
+    slot_hidden: List[int] = field(default_factory=lambda: [32, 16])
+    ego_hidden: int = 16
+    joint_hidden: int = 64
+    dueling: bool = True
+
+    def __post_init__(self) -> None:
+        _check(len(self.slot_hidden) >= 1 and all(h >= 1 for h in self.slot_hidden),
+               "agent.network.slot_hidden", list(self.slot_hidden), "non-empty lists of sizes >= 1")
+        _check(self.ego_hidden >= 1, "agent.network.ego_hidden", self.ego_hidden, "[1, inf)")
+        _check(self.joint_hidden >= 1, "agent.network.joint_hidden", self.joint_hidden, "[1, inf)")
+
+
+@dataclass
+class AgentConfig:
+    """The learner (paper Table II). ``rpf`` and ``dqn`` are two fillings of this schema."""
+
+    name: str = "rpf"
+    num_members: int = 10
+    prior_scale: float = 1.0
+    p_add: float = 0.5
+    exploration: str = "thompson"
+    eps_init: float = 1.0
+    eps_end: float = 0.05
+    eps_annealing_steps: int = 1_000_000
+    gamma: float = 0.99
+    lr: float = 5e-4
+    batch_size: int = 32
+    huber_delta: float = 10.0
+    double_dqn: bool = True
+    target_update_interval: int = 20_000
+    cv_safe: float = 0.2
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+
+    def __post_init__(self) -> None:
+        _check(self.name in AGENTS, "agent.name", self.name, f"{AGENTS}")
+        _check(self.num_members >= 1, "agent.num_members", self.num_members, "[1, inf)")
+        _check(self.prior_scale >= 0, "agent.prior_scale", self.prior_scale, "[0, inf)")
+        _check(0 < self.p_add <= 1, "agent.p_add", self.p_add, "(0, 1]")
+        _check(self.exploration in EXPLORATIONS, "agent.exploration", self.exploration, f"{EXPLORATIONS}")
+        _check(0 <= self.eps_end <= self.eps_init <= 1, "agent.eps_init/eps_end",
+               (self.eps_init, self.eps_end), "0 <= eps_end <= eps_init <= 1")
+        _check(self.eps_annealing_steps >= 1, "agent.eps_annealing_steps", self.eps_annealing_steps, "[1, inf)")
+        _check(0 <= self.gamma <= 1, "agent.gamma", self.gamma, "[0, 1]")
+        _check(self.lr > 0, "agent.lr", self.lr, "(0, inf)")
+        _check(self.batch_size >= 1, "agent.batch_size", self.batch_size, "[1, inf)")
+        _check(self.huber_delta > 0, "agent.huber_delta", self.huber_delta, "(0, inf)")
+        _check(self.target_update_interval >= 1, "agent.target_update_interval",
+               self.target_update_interval, "[1, inf)")
+        _check(self.cv_safe > 0, "agent.cv_safe", self.cv_safe, "(0, inf]")
+        if self.exploration == "thompson" and self.num_members < 2:
+            raise ValueError(f"agent.exploration='thompson' needs agent.num_members >= 2, got {self.num_members}")
+        if isinstance(self.network, dict):  # built from a plain dict (not through OmegaConf)
+            self.network = NetworkConfig(**self.network)
+
+
+@dataclass
+class TrainingConfig:
+    """The training loop (Algorithm 1) and its bookkeeping."""
+
+    total_steps: int = 3_000_000
+    num_envs: int = 1
+    steps_per_collect: int = 50
+    learning_starts: int = 50_000
+    replay_capacity: int = 500_000
+    updates_per_step: float = 1.0
+    checkpoint_interval: int = 100_000
+    resume: bool = True
+    stop_after_steps: Optional[int] = None
+    num_threads: int = 1
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        _check(self.total_steps >= 1, "training.total_steps", self.total_steps, "[1, inf)")
+        _check(self.num_envs >= 1, "training.num_envs", self.num_envs, "[1, inf)")
+        _check(self.steps_per_collect >= 1, "training.steps_per_collect", self.steps_per_collect, "[1, inf)")
+        _check(self.learning_starts >= 0, "training.learning_starts", self.learning_starts, "[0, inf)")
+        _check(self.replay_capacity >= 1, "training.replay_capacity", self.replay_capacity, "[1, inf)")
+        _check(self.updates_per_step > 0, "training.updates_per_step", self.updates_per_step, "(0, inf)")
+        _check(self.checkpoint_interval >= 1, "training.checkpoint_interval", self.checkpoint_interval, "[1, inf)")
+        _check(self.num_threads >= 1, "training.num_threads", self.num_threads, "[1, inf)")
+        batch = self.num_envs * self.steps_per_collect
+        if self.checkpoint_interval % batch:
+            raise ValueError(
+                f"training.checkpoint_interval={self.checkpoint_interval} must be a multiple of "
+                f"training.num_envs * training.steps_per_collect = {batch} (checkpoints fall between collections)"
+            )
+        if self.stop_after_steps is not None:
+            _check(self.stop_after_steps >= 1, "training.stop_after_steps", self.stop_after_steps, "[1, inf) or null")
+
+
+@dataclass
+class EvaluationConfig:
+    """The fixed test set (paper Sect. IV) and the out-of-distribution sweep."""
+
+    interval: int = 50_000
+    num_episodes: int = 100
+    seed: int = 20_200_920
+    ood_speeds: List[float] = field(default_factory=lambda: [float(v) for v in range(10, 21)])
+    cv_percentiles: List[float] = field(default_factory=lambda: [1.0, 10.0, 90.0, 99.0])
+    suggest_margin: float = 1.333
+
+    def __post_init__(self) -> None:
+        _check(self.interval >= 1, "evaluation.interval", self.interval, "[1, inf)")
+        _check(self.num_episodes >= 1, "evaluation.num_episodes", self.num_episodes, "[1, inf)")
+        _check(self.seed >= 0, "evaluation.seed", self.seed, "[0, 2**63)")
+        _check(all(v > 0 for v in self.ood_speeds), "evaluation.ood_speeds", list(self.ood_speeds), "(0, inf)")
+        _check(all(0 <= p <= 100 for p in self.cv_percentiles), "evaluation.cv_percentiles",
+               list(self.cv_percentiles), "[0, 100]")
+        _check(self.suggest_margin >= 1, "evaluation.suggest_margin", self.suggest_margin, "[1, inf)")
+
+
+@dataclass
+class LoggerConfig:
+    """Where the metrics go (TorchRL loggers) and how progress is shown."""
+
+    backend: str = "csv"
+    progress_bar: bool = True
+    log_interval: int = 5_000
+
+    def __post_init__(self) -> None:
+        _check(self.backend in LOGGERS, "logger.backend", self.backend, f"{LOGGERS}")
+        _check(self.log_interval >= 1, "logger.log_interval", self.log_interval, "[1, inf)")
+
+
+@dataclass
+class Config:
+    """The whole run."""
+
+    env: IntersectionConfig = field(default_factory=IntersectionConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    seed: int = 0
+    experiment_name: str = "default"
+
+    def __post_init__(self) -> None:
+        _check(0 <= self.seed < 2**31, "seed", self.seed, "[0, 2**31)")
+        if self.seed == self.evaluation.seed:
+            raise ValueError(f"seed={self.seed} equals evaluation.seed: the test set must be disjoint from training")
+
+
+def register_configs() -> None:
+    """Register every schema in Hydra's ConfigStore (idempotent)."""
+    cs = ConfigStore.instance()
+    cs.store(name="base_config", node=Config)
+    cs.store(group="env", name="base_env", node=IntersectionConfig)
+    cs.store(group="agent", name="base_agent", node=AgentConfig)
+    cs.store(group="training", name="base_training", node=TrainingConfig)
+    cs.store(group="evaluation", name="base_evaluation", node=EvaluationConfig)
+    cs.store(group="logger", name="base_logger", node=LoggerConfig)
+
+
+register_configs()
+
+
+def to_config(cfg: DictConfig | Config) -> Config:
+    """Turn a composed DictConfig into the typed :class:`Config`, checking every range."""
+    if isinstance(cfg, Config):
+        return cfg
+    obj = OmegaConf.to_object(cfg)
+    if not isinstance(obj, Config):  # composed without the schema (e.g. a plain yaml)
+        obj = Config(**{k: v for k, v in obj.items() if k in Config.__dataclass_fields__})
+    return obj
+
+
+def compose(overrides: Optional[List[str]] = None, config_name: str = "config") -> DictConfig:
+    """Compose the project's config outside of a Hydra app (tests, notebooks)."""
+    from pathlib import Path
+
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    conf_dir = str(Path(__file__).resolve().parent.parent / "conf")
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=conf_dir, version_base="1.3"):
+        return hydra_compose(config_name=config_name, overrides=list(overrides or []))
+
+
+__all__ = [
+    "AgentConfig",
+    "Config",
+    "EvaluationConfig",
+    "LoggerConfig",
+    "NetworkConfig",
+    "TrainingConfig",
+    "compose",
+    "register_configs",
+    "to_config",
+]

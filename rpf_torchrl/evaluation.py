@@ -1,0 +1,288 @@
+"""Fixed test sets, in and out of distribution, and their metrics (paper Sect. IV).
+
+The test set is ``evaluation.num_episodes`` episodes drawn by a batched
+:class:`~rpf_torchrl.envs.IntersectionEnv` seeded with ``evaluation.seed`` (a seed no training run
+uses): the same episodes for every evaluation of every run. The out-of-distribution sets are the
+same episodes with every other vehicle's desired speed set to one value (``env.ood_speed``).
+
+Each episode runs from reset to its first ``done``; rows that finish early keep being stepped
+(the batch moves together) but their outputs are ignored. The policy is the mean-greedy policy
+with the confidence criterion (:class:`~rpf_torchrl.modules.ConfidenceGatedQValueModule`);
+``cv_safe=inf`` is the plain greedy policy (DQN, or RPF without the criterion).
+
+Metrics (all per episode, averaged over the test set, except the ``cv_*`` ones, which are over
+every decision of every episode): ``return``, ``success_rate`` (goal reached), ``collision_rate``,
+``timeout_rate``, ``fallback_rate`` (share of episodes with at least one fallback action),
+``length`` (decisions), ``cv_mean`` and ``cv_p<q>`` (c_v of the recommended, i.e. mean-greedy
+available, action).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from rpf_torchrl.config import AgentConfig, Config, EvaluationConfig, NetworkConfig
+from rpf_torchrl.envs import IntersectionConfig, IntersectionEnv
+from rpf_torchrl.modules import EnsembleQNetwork, make_gated_actor
+
+#: Decisions per second on average (25 Hz simulation, 6.25 simulation steps per decision).
+DECISION_HZ = 4.0
+
+
+@dataclass
+class Episodes:
+    """The outcome of a test set: per-episode arrays ``[N]`` and per-decision arrays ``[T, N]``."""
+
+    returns: np.ndarray
+    goal: np.ndarray
+    collision: np.ndarray
+    timeout: np.ndarray
+    fallback_any: np.ndarray
+    length: np.ndarray
+    cv_TN: np.ndarray  # c_v of the recommended action; NaN after the episode ended
+    fallback_TN: np.ndarray
+    action_TN: np.ndarray  # -1 after the episode ended
+
+    def cv_values(self) -> np.ndarray:
+        """c_v of the recommended action at every decision of every episode."""
+        return self.cv_TN[~np.isnan(self.cv_TN)]
+
+    def max_cv(self) -> np.ndarray:
+        """Per-episode maximum c_v (NaN-safe)."""
+        return np.nanmax(np.where(np.isnan(self.cv_TN), -np.inf, self.cv_TN), axis=0)
+
+    def metrics(self, percentiles: Sequence[float] = (1, 10, 90, 99)) -> dict[str, float]:
+        cv = self.cv_values()
+        out = {
+            "return": float(self.returns.mean()),
+            "success_rate": float(self.goal.mean()),
+            "collision_rate": float(self.collision.mean()),
+            "timeout_rate": float(self.timeout.mean()),
+            "fallback_rate": float(self.fallback_any.mean()),
+            "length": float(self.length.mean()),
+            "cv_mean": float(cv.mean()) if cv.size else float("nan"),
+        }
+        for q in percentiles:
+            out[f"cv_p{q:g}"] = float(np.percentile(cv, q)) if cv.size else float("nan")
+        return out
+
+    def cv_before_collisions(self, horizon: int = 20) -> list[list[float]]:
+        """For each collision episode, c_v of its last ``horizon`` decisions (the last one is the collision)."""
+        traces = []
+        for n in np.flatnonzero(self.collision):
+            end = int(self.length[n])
+            traces.append(self.cv_TN[max(0, end - horizon):end, n].tolist())
+        return traces
+
+
+class TestSet:
+    """The fixed test episodes of one env config, run with any ensemble network.
+
+    >>> from rpf_torchrl.config import EvaluationConfig
+    >>> from rpf_torchrl.envs import IntersectionConfig
+    >>> from rpf_torchrl.modules import EnsembleQNetwork
+    >>> ts = TestSet(IntersectionConfig(), EvaluationConfig(num_episodes=4))
+    >>> m = ts.evaluate(EnsembleQNetwork(num_members=3), cv_safe=0.2)
+    >>> sorted(m)[:4]
+    ['collision_rate', 'cv_mean', 'cv_p1', 'cv_p10']
+    """
+
+    def __init__(self, env_cfg: IntersectionConfig, eval_cfg: EvaluationConfig):
+        self.env_cfg = env_cfg
+        self.eval_cfg = eval_cfg
+        self.max_decisions = int(math.ceil(env_cfg.timeout * DECISION_HZ)) + 8
+
+    def run(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf, ood_speed: float | None = None) -> Episodes:
+        """Play every test episode once with the (gated) mean-greedy policy of ``net``."""
+        env_cfg = self.env_cfg if ood_speed is None else replace(self.env_cfg, ood_speed=float(ood_speed))
+        n = self.eval_cfg.num_episodes
+        env = IntersectionEnv(env_cfg, batch_size=[n], seed=self.eval_cfg.seed)
+        actor = make_gated_actor(net, cv_safe=cv_safe)
+        alive = torch.ones(n, dtype=torch.bool)
+        returns = torch.zeros(n)
+        goal = torch.zeros(n, dtype=torch.bool)
+        collision = torch.zeros(n, dtype=torch.bool)
+        timeout = torch.zeros(n, dtype=torch.bool)
+        length = torch.zeros(n, dtype=torch.long)
+        cvs, fallbacks, actions = [], [], []
+        was_training = net.training
+        net.eval()
+        try:
+            with torch.no_grad():
+                td = env.reset()
+                for _ in range(self.max_decisions):
+                    td = actor(td)
+                    cvs.append(torch.where(alive, td["action_cv"], torch.nan))
+                    fallbacks.append(td["fallback_used"] & alive)
+                    actions.append(torch.where(alive, td["action"], -1))
+                    td = env.step(td)
+                    nxt = td["next"]
+                    returns += nxt["reward"].squeeze(-1) * alive
+                    length += alive.long()
+                    ended = nxt["done"].squeeze(-1) & alive
+                    goal |= ended & nxt["goal_reached"].squeeze(-1)
+                    collision |= ended & nxt["collision"].squeeze(-1)
+                    timeout |= ended & nxt["truncated"].squeeze(-1) & ~nxt["terminated"].squeeze(-1)
+                    alive &= ~ended
+                    if not bool(alive.any()):
+                        break
+                    td = nxt.exclude("reward", "done", "terminated", "truncated")
+        finally:
+            net.train(was_training)
+        if bool(alive.any()):
+            raise RuntimeError(f"{int(alive.sum())} test episodes did not end within {self.max_decisions} decisions")
+        fallback_TN = torch.stack(fallbacks).numpy()
+        return Episodes(
+            returns=returns.numpy(),
+            goal=goal.numpy(),
+            collision=collision.numpy(),
+            timeout=timeout.numpy(),
+            fallback_any=fallback_TN.any(0),
+            length=length.numpy(),
+            cv_TN=torch.stack(cvs).float().numpy(),
+            fallback_TN=fallback_TN,
+            action_TN=torch.stack(actions).numpy(),
+        )
+
+    def evaluate(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf,
+                 ood_speed: float | None = None) -> dict[str, float]:
+        """:meth:`run` then :meth:`Episodes.metrics`."""
+        return self.run(net, cv_safe=cv_safe, ood_speed=ood_speed).metrics(self.eval_cfg.cv_percentiles)
+
+
+def suggest_cv_safe(cv_values: np.ndarray, *, margin: float = 4 / 3, percentile: float = 99.0) -> float:
+    """The paper's rule, automated: c_v^safe a margin above the in-distribution 99th percentile of the
+    chosen action's c_v (the paper saw 0.15 and chose 0.2, a margin of 4/3), rounded up to 0.01."""
+    if cv_values.size == 0:
+        raise ValueError("suggest_cv_safe needs at least one c_v value")
+    raw = float(np.percentile(cv_values, percentile)) * margin
+    return max(0.01, math.ceil(raw * 100 - 1e-9) / 100)
+
+
+def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """Area under the ROC curve of a score separating ``positive`` from ``negative`` (Mann-Whitney U,
+    ties counted half). NaN when either side is empty."""
+    pos, neg = np.asarray(positive, float), np.asarray(negative, float)
+    if pos.size == 0 or neg.size == 0:
+        return float("nan")
+    allv = np.concatenate([pos, neg])
+    order = allv.argsort(kind="mergesort")
+    ranks = np.empty_like(allv)
+    sorted_v = allv[order]
+    # average ranks over ties
+    i = 0
+    while i < len(sorted_v):
+        j = i
+        while j + 1 < len(sorted_v) and sorted_v[j + 1] == sorted_v[i]:
+            j += 1
+        ranks[order[i:j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    u = ranks[: pos.size].sum() - pos.size * (pos.size + 1) / 2
+    return float(u / (pos.size * neg.size))
+
+
+def load_agent(path: str | os.PathLike) -> tuple[EnsembleQNetwork, Config]:
+    """Load an ``agent.pt`` written by training (networks only) and the config that built it."""
+    from rpf_torchrl.train import make_network
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "agent.pt"
+    blob = torch.load(path, map_location="cpu", weights_only=False)
+    c = blob["config"]
+    agent = dict(c["agent"])
+    agent["network"] = NetworkConfig(**agent["network"])
+    cfg = Config(
+        env=IntersectionConfig(**c["env"]),
+        agent=AgentConfig(**agent),
+        evaluation=EvaluationConfig(**c["evaluation"]),
+        seed=c["seed"],
+        experiment_name=c["experiment_name"],
+    )
+    net = make_network(cfg.agent)
+    net.load_state_dict(blob["net"])
+    net.eval()
+    return net, cfg
+
+
+def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None = None,
+                   ood_speeds: Sequence[float] | None = None) -> dict[str, Any]:
+    """The full evaluation of a trained agent (paper Sect. IV-A/B, Fig. 5-8).
+
+    In distribution: without the criterion, with ``cv_safe`` (default ``agent.cv_safe``) and with the
+    suggested value; out of distribution: the same three policies at each speed of ``ood_speeds``.
+    Also the c_v percentiles, the c_v trace before each collision, and ROC AUCs of the per-episode
+    maximum c_v for separating collision episodes (in distribution) and OOD episodes from normal ones.
+    """
+    ecfg = cfg.evaluation
+    ts = TestSet(cfg.env, ecfg)
+    cv_safe = cfg.agent.cv_safe if cv_safe is None else cv_safe
+    speeds = list(ecfg.ood_speeds if ood_speeds is None else ood_speeds)
+    ensemble = cfg.agent.num_members > 1
+
+    plain = ts.run(net)
+    suggested = suggest_cv_safe(plain.cv_values(), margin=ecfg.suggest_margin) if ensemble else math.inf
+    policies = {"greedy": math.inf}
+    if ensemble:
+        policies |= {"gated": cv_safe, "gated_suggested": suggested}
+    result: dict[str, Any] = {
+        "agent": cfg.agent.name,
+        "cv_safe": cv_safe,
+        "suggested_cv_safe": suggested,
+        "num_episodes": ecfg.num_episodes,
+        "in_distribution": {"greedy": plain.metrics(ecfg.cv_percentiles)},
+        "ood": {},
+        "cv_before_collision": plain.cv_before_collisions(),
+    }
+    for name, thr in policies.items():
+        if name != "greedy":
+            result["in_distribution"][name] = ts.evaluate(net, cv_safe=thr)
+    ood_max_cv = []
+    for v in speeds:
+        row = {}
+        for name, thr in policies.items():
+            eps = ts.run(net, cv_safe=thr, ood_speed=v)
+            row[name] = eps.metrics(ecfg.cv_percentiles)
+            if name == "greedy":
+                ood_max_cv.append((v, eps.max_cv()))
+        result["ood"][f"{v:g}"] = row
+    id_max = plain.max_cv()
+    beyond = [m for v, m in ood_max_cv if v > cfg.env.desired_speed_max]
+    result["auc"] = {
+        "collision_vs_normal": roc_auc(id_max[plain.collision], id_max[~plain.collision]),
+        "ood_vs_in_distribution": roc_auc(np.concatenate(beyond) if beyond else np.array([]), id_max),
+    }
+    return result
+
+
+def write_results(result: dict[str, Any], out_dir: str | os.PathLike, stem: str = "evaluation") -> tuple[Path, Path]:
+    """Write the result as JSON and a flat CSV (one row per distribution x policy)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    jpath, cpath = out_dir / f"{stem}.json", out_dir / f"{stem}.csv"
+    with open(jpath, "w") as f:
+        json.dump(result, f, indent=2)
+    rows = []
+    for name, m in result["in_distribution"].items():
+        rows.append({"distribution": "in", "speed": "", "policy": name, **m})
+    for v, row in result["ood"].items():
+        for name, m in row.items():
+            rows.append({"distribution": "ood", "speed": v, "policy": name, **m})
+    fields = list(rows[0])
+    with open(cpath, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    return jpath, cpath
+
+
+__all__ = ["Episodes", "TestSet", "evaluate_agent", "load_agent", "roc_auc", "suggest_cv_safe", "write_results"]

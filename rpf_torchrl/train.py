@@ -1,0 +1,410 @@
+"""The off-policy training loop of the paper (Algorithm 1), for the RPF ensemble and the DQN baseline.
+
+collector (TorchRL ``Collector`` over the batched env) -> :class:`~rpf_torchrl.data.BootstrapReplayBuffer`
+-> one update of every member per collected environment step (after ``learning_starts``)
+-> ``HardUpdate`` of the target -> evaluation every ``evaluation.interval`` steps on the fixed test
+set -> TorchRL logger (``train/``, ``eval/``, ``time/`` metrics) -> atomic checkpoint.
+
+A run folder holds:
+
+* ``metrics.csv`` — one row per evaluation (``step`` and every ``eval/`` metric), rewritten atomically;
+* ``train_log.csv`` — one row per ``logger.log_interval`` steps (``train/`` and ``time/`` metrics);
+* ``agent.pt`` — the networks only (small), with the config, for :mod:`rpf_torchrl.evaluation`;
+* ``checkpoint/`` — everything needed to resume exactly (networks, target, optimiser, replay buffer,
+  counters, every RNG, the environments' state and the collector's current step);
+* the TorchRL logger's own files under ``logs/``.
+
+Every RNG of a run is seeded in :func:`seed_everything`; the same config and seed give the same numbers,
+and a run killed after a checkpoint and resumed ends with the same metrics as one that was not.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import random
+import shutil
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.envs import RewardSum, TransformedEnv
+from torchrl.envs.utils import ExplorationType
+from torchrl.modules import EGreedyModule
+from torchrl.objectives import HardUpdate
+from torchrl.record.loggers import get_logger
+from tqdm.auto import tqdm
+
+from rpf_torchrl.config import AgentConfig, Config, to_config
+from rpf_torchrl.data import BootstrapReplayBuffer
+from rpf_torchrl.envs import IntersectionEnv
+from rpf_torchrl.modules import (
+    EnsembleQNetwork,
+    SampleEnsembleMember,
+    make_dqn_actor,
+    make_ensemble_value_module,
+    make_thompson_actor,
+)
+from rpf_torchrl.objectives import EnsembleDQNLoss
+
+#: Offsets of the derived seeds from the run's seed (one place for every RNG of a run).
+SEED_OFFSETS = {"env": 0, "replay": 1, "member": 2}
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's, NumPy's and torch's global RNGs (the env, buffer and member sampler have their own)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def make_env(cfg: Config, *, num_envs: int, seed: int) -> TransformedEnv:
+    """The training environment: the batched simulator, the episode-return tracker and, for Thompson
+    sampling, the per-episode ensemble member ``ensemble_index``."""
+    env = TransformedEnv(
+        IntersectionEnv(cfg.env, batch_size=[num_envs], seed=seed + SEED_OFFSETS["env"]),
+        RewardSum(in_keys=["reward"], out_keys=["episode_reward"]),
+    )
+    if cfg.agent.exploration == "thompson":
+        env.append_transform(
+            SampleEnsembleMember(num_members=cfg.agent.num_members, seed=seed + SEED_OFFSETS["member"])
+        )
+    return env
+
+
+def make_network(agent: AgentConfig) -> EnsembleQNetwork:
+    """The ensemble Q-network of the agent (K=1, beta=0 for DQN)."""
+    net = agent.network
+    return EnsembleQNetwork(
+        num_members=agent.num_members,
+        prior_scale=agent.prior_scale,
+        slot_hidden=list(net.slot_hidden),
+        ego_hidden=net.ego_hidden,
+        joint_hidden=net.joint_hidden,
+        dueling=net.dueling,
+    )
+
+
+def make_actor(net: EnsembleQNetwork, agent: AgentConfig):
+    """The exploration policy: Thompson (RPF) or epsilon-greedy (DQN); returns ``(actor, egreedy)``."""
+    if agent.exploration == "thompson":
+        return make_thompson_actor(net), None
+    actor = make_dqn_actor(
+        net, eps_init=agent.eps_init, eps_end=agent.eps_end, annealing_num_steps=agent.eps_annealing_steps
+    )
+    egreedy = next(m for m in actor.modules() if isinstance(m, EGreedyModule))
+    return actor, egreedy
+
+
+def make_replay_buffer(cfg: Config, *, seed: int) -> BootstrapReplayBuffer:
+    """The shared replay memory with per-member bootstrap masks."""
+    return BootstrapReplayBuffer(
+        capacity=cfg.training.replay_capacity,
+        num_members=cfg.agent.num_members,
+        p_add=cfg.agent.p_add,
+        batch_size=cfg.agent.batch_size,
+        seed=seed + SEED_OFFSETS["replay"],
+    )
+
+
+def make_loss(net: EnsembleQNetwork, agent: AgentConfig) -> tuple[EnsembleDQNLoss, HardUpdate]:
+    """The member-aligned Double DQN loss and its hard target updater."""
+    loss = EnsembleDQNLoss(
+        make_ensemble_value_module(net, member_aligned=True),
+        gamma=agent.gamma,
+        delta=agent.huber_delta,
+        double_dqn=agent.double_dqn,
+    )
+    updater = HardUpdate(loss, value_network_update_interval=agent.target_update_interval)
+    return loss, updater
+
+
+def make_optimizer(loss: EnsembleDQNLoss, agent: AgentConfig) -> torch.optim.Adam:
+    """Adam over the trainable weights only (the priors are buffers and never reach it)."""
+    params = [p for p in loss.parameters() if p.requires_grad]
+    return torch.optim.Adam(params, lr=agent.lr, fused=True)
+
+
+def resolve_run_dir(cfg: Config, run_dir: str | os.PathLike | None) -> Path:
+    """The run folder: given, else Hydra's output folder, else ``outputs/<experiment>/<agent>_seed<seed>``."""
+    if run_dir is not None:
+        return Path(run_dir)
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:
+        return Path("outputs") / cfg.experiment_name / f"{cfg.agent.name}_seed{cfg.seed}"
+
+
+def _write_csv_atomic(path: Path, rows: list[dict[str, Any]]) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    fields: list[str] = []
+    for row in rows:
+        fields += [k for k in row if k not in fields]
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
+def save_agent(path: Path, net: EnsembleQNetwork, cfg: Config, step: int) -> None:
+    """Write the networks only (and the config that built them), atomically."""
+    tmp = path.with_suffix(".tmp")
+    torch.save({"net": net.state_dict(), "config": asdict(cfg), "step": step}, tmp)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    """Holds every piece of a run; :meth:`run` trains, evaluates, logs and checkpoints."""
+
+    def __init__(self, cfg: Config, run_dir: Path):
+        from rpf_torchrl.evaluation import TestSet
+
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        tcfg, acfg = cfg.training, cfg.agent
+        torch.set_num_threads(tcfg.num_threads)
+        seed_everything(cfg.seed)
+
+        self.env = make_env(cfg, num_envs=tcfg.num_envs, seed=cfg.seed)
+        self.net = make_network(acfg)
+        self.actor, self.egreedy = make_actor(self.net, acfg)
+        self.buffer = make_replay_buffer(cfg, seed=cfg.seed)
+        self.loss, self.updater = make_loss(self.net, acfg)
+        self.optim = make_optimizer(self.loss, acfg)
+        self.collector = Collector(
+            self.env,
+            self.actor,
+            frames_per_batch=tcfg.num_envs * tcfg.steps_per_collect,
+            total_frames=-1,
+            exploration_type=ExplorationType.RANDOM,
+            split_trajs=False,
+        )
+        self.test_set = TestSet(cfg.env, cfg.evaluation)
+        self.steps = 0
+        self.updates = 0
+        self.episodes = 0
+        self.eval_rows: list[dict[str, Any]] = []
+        self.train_rows: list[dict[str, Any]] = []
+        self._window: dict[str, list[float]] = {"return": [], "success": [], "collision": [], "loss": []}
+        self.wall_time = 0.0
+        self.logger = None
+
+    # ------------------------------------------------------------------ checkpoints
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.run_dir / "checkpoint"
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "net": self.net.state_dict(),
+            "loss": self.loss.state_dict(),
+            "optim": self.optim.state_dict(),
+            "updater_counter": self.updater.counter,
+            "actor": self.actor.state_dict(),
+            "env": self.env.state_dict(),
+            "carrier": self.collector._carrier.clone(),
+            "counters": {"steps": self.steps, "updates": self.updates, "episodes": self.episodes},
+            "wall_time": self.wall_time,
+            "eval_rows": self.eval_rows,
+            "train_rows": self.train_rows,
+            "window": self._window,
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "numpy": np.random.get_state(),
+                "python": random.getstate(),
+            },
+            "logger": self.logger.state_dict() if self.logger is not None else None,
+            "config": asdict(self.cfg),
+        }
+
+    def save_checkpoint(self) -> None:
+        """Write the checkpoint atomically: build it aside, then swap folders."""
+        tmp = self.run_dir / "checkpoint.tmp"
+        old = self.run_dir / "checkpoint.old"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        torch.save(self.state_dict(), tmp / "state.pt")
+        self.buffer.dumps(tmp / "replay")
+        if self.checkpoint_dir.exists():
+            os.replace(self.checkpoint_dir, old)
+        os.replace(tmp, self.checkpoint_dir)
+        shutil.rmtree(old, ignore_errors=True)
+
+    def load_checkpoint(self) -> bool:
+        """Restore from ``checkpoint/`` (or a half-swapped ``checkpoint.old/``); False if there is none."""
+        ckpt = self.checkpoint_dir
+        if not (ckpt / "state.pt").exists():
+            ckpt = self.run_dir / "checkpoint.old"
+            if not (ckpt / "state.pt").exists():
+                return False
+        state = torch.load(ckpt / "state.pt", weights_only=False)
+        saved_cfg = state["config"]
+        if saved_cfg["agent"] != asdict(self.cfg.agent) or saved_cfg["env"] != asdict(self.cfg.env):
+            raise ValueError(
+                f"the checkpoint in {ckpt} was written by a different agent/env config; "
+                "use another run folder or training.resume=false"
+            )
+        self.net.load_state_dict(state["net"])
+        self.loss.load_state_dict(state["loss"])
+        self.optim.load_state_dict(state["optim"])
+        self.updater.counter = state["updater_counter"]
+        self.actor.load_state_dict(state["actor"])
+        self.env.load_state_dict(state["env"])
+        self.collector._carrier.update(state["carrier"])
+        self.buffer.loads(ckpt / "replay")
+        c = state["counters"]
+        self.steps, self.updates, self.episodes = c["steps"], c["updates"], c["episodes"]
+        self.wall_time = state["wall_time"]
+        self.eval_rows, self.train_rows, self._window = state["eval_rows"], state["train_rows"], state["window"]
+        torch.set_rng_state(state["rng"]["torch"])
+        np.random.set_state(state["rng"]["numpy"])
+        random.setstate(state["rng"]["python"])
+        self._logger_state = state["logger"]
+        return True
+
+    # ------------------------------------------------------------------ the loop
+    def _make_logger(self, state: dict | None):
+        backend = self.cfg.logger.backend
+        if backend == "none":
+            return None
+        return get_logger(backend, logger_name=str(self.run_dir), experiment_name="logs", state_dict=state)
+
+    def _log(self, metrics: dict[str, float], step: int) -> None:
+        if self.logger is not None:
+            for k, v in metrics.items():
+                self.logger.log_scalar(k, float(v), step=step)
+
+    def evaluate(self) -> dict[str, float]:
+        """Evaluate the current greedy policy on the fixed test set (no confidence criterion)."""
+        metrics = self.test_set.evaluate(self.net, cv_safe=math.inf)
+        row = {"step": self.steps, **{f"eval/{k}": v for k, v in metrics.items()}}
+        self.eval_rows.append(row)
+        _write_csv_atomic(self.run_dir / "metrics.csv", self.eval_rows)
+        self._log(row | {}, self.steps)
+        save_agent(self.run_dir / "agent.pt", self.net, self.cfg, self.steps)
+        return row
+
+    def _update(self, n: int) -> None:
+        for _ in range(n):
+            batch = self.buffer.sample()
+            loss_td = self.loss(batch)
+            self.optim.zero_grad(set_to_none=True)
+            loss_td["loss"].backward()
+            self.optim.step()
+            self.updater.step()
+            self.updates += 1
+        if n:
+            self._window["loss"].append(float(loss_td["loss"].detach()))
+
+    def _record_episodes(self, data: TensorDict) -> None:
+        done = data["next", "done"].squeeze(-1)
+        if not bool(done.any()):
+            return
+        self.episodes += int(done.sum())
+        self._window["return"] += data["next", "episode_reward"][done].squeeze(-1).tolist()
+        self._window["success"] += data["next", "goal_reached"][done].squeeze(-1).float().tolist()
+        self._window["collision"] += data["next", "collision"][done].squeeze(-1).float().tolist()
+
+    def _flush_train_log(self, steps_per_second: float) -> dict[str, float]:
+        w = self._window
+        row: dict[str, Any] = {"step": self.steps}
+        if w["return"]:
+            row["train/episode_return"] = float(np.mean(w["return"]))
+            row["train/success_rate"] = float(np.mean(w["success"]))
+            row["train/collision_rate"] = float(np.mean(w["collision"]))
+        if w["loss"]:
+            row["train/loss"] = float(np.mean(w["loss"]))
+        row["train/episodes"] = self.episodes
+        row["train/updates"] = self.updates
+        if self.egreedy is not None:
+            row["train/epsilon"] = float(self.egreedy.eps)
+        row["time/steps_per_second"] = steps_per_second
+        row["time/elapsed_s"] = self.wall_time
+        for v in w.values():
+            v.clear()
+        self.train_rows.append(row)
+        _write_csv_atomic(self.run_dir / "train_log.csv", self.train_rows)
+        self._log({k: v for k, v in row.items() if k != "step"}, self.steps)
+        return row
+
+    def run(self) -> dict[str, Any]:
+        tcfg, ecfg = self.cfg.training, self.cfg.evaluation
+        resumed = tcfg.resume and self.load_checkpoint()
+        self.logger = self._make_logger(getattr(self, "_logger_state", None) if resumed else None)
+        if self.logger is not None and not resumed:
+            self.logger.log_hparams(OmegaConf.create(asdict(self.cfg)))
+        if not self.eval_rows:
+            self.evaluate()  # the untrained agent, at step 0
+        stop_at = tcfg.total_steps if tcfg.stop_after_steps is None else min(tcfg.total_steps, tcfg.stop_after_steps)
+        last_log_time, last_log_steps = time.perf_counter(), self.steps
+        bar = tqdm(total=tcfg.total_steps, initial=self.steps, disable=not self.cfg.logger.progress_bar,
+                   unit="step", dynamic_ncols=True)
+        try:
+            collect = iter(self.collector)
+            while self.steps < stop_at:
+                t0 = time.perf_counter()
+                data = next(collect).reshape(-1)
+                self.buffer.extend(data)
+                self._record_episodes(data)
+                n_new = data.numel()
+                prev = self.steps
+                self.steps += n_new
+                if self.egreedy is not None:
+                    self.egreedy.step(n_new)
+                due = math.floor(max(0, self.steps - tcfg.learning_starts) * tcfg.updates_per_step)
+                self._update(due - self.updates)
+                self.wall_time += time.perf_counter() - t0
+                bar.update(n_new)
+                if self.steps // ecfg.interval > prev // ecfg.interval or self.steps >= tcfg.total_steps:
+                    row = self.evaluate()
+                    bar.set_postfix(success=f"{row['eval/success_rate']:.2f}")
+                if self.steps // self.cfg.logger.log_interval > prev // self.cfg.logger.log_interval:
+                    now = time.perf_counter()
+                    sps = (self.steps - last_log_steps) / max(now - last_log_time, 1e-9)
+                    last_log_time, last_log_steps = now, self.steps
+                    self._flush_train_log(sps)
+                if (self.steps // tcfg.checkpoint_interval > prev // tcfg.checkpoint_interval
+                        or self.steps >= tcfg.total_steps):
+                    self.save_checkpoint()
+        finally:
+            bar.close()
+            self.collector.shutdown()
+        final = dict(self.eval_rows[-1])
+        final["steps"] = self.steps
+        final["updates"] = self.updates
+        final["run_dir"] = str(self.run_dir)
+        return final
+
+
+def train(cfg: DictConfig | Config, run_dir: str | os.PathLike | None = None) -> dict[str, Any]:
+    """Validate the config (before anything is built), then train; returns the last evaluation's metrics."""
+    config = to_config(cfg)
+    trainer = Trainer(config, resolve_run_dir(config, run_dir))
+    return trainer.run()
+
+
+__all__ = [
+    "SEED_OFFSETS",
+    "Trainer",
+    "make_actor",
+    "make_env",
+    "make_loss",
+    "make_network",
+    "make_optimizer",
+    "make_replay_buffer",
+    "resolve_run_dir",
+    "save_agent",
+    "seed_everything",
+    "train",
+]

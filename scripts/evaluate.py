@@ -1,0 +1,64 @@
+"""Evaluate a trained agent: in distribution with and without the confidence criterion, and the
+out-of-distribution sweep; writes evaluation.json / evaluation.csv next to the checkpoint.
+
+    python scripts/evaluate.py                                  # the shipped RPF agent (outputs/paper/agents/rpf.pt)
+    python scripts/evaluate.py outputs/quick/rpf_seed0          # a run folder (its agent.pt)
+    python scripts/evaluate.py path/to/agent.pt --cv-safe 0.15 --speeds 10 15 20 --episodes 100
+    python scripts/evaluate.py --gif episode.gif --episode 3    # also render one test episode
+"""
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from rpf_torchrl.evaluation import evaluate_agent, load_agent, render_episode, write_results
+
+SHIPPED = Path(__file__).resolve().parent.parent / "outputs" / "paper" / "agents" / "rpf.pt"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint", nargs="?", default=str(SHIPPED), help="agent.pt or a run folder")
+    p.add_argument("--cv-safe", type=float, default=None, help="c_v^safe of the gated policy (default: agent's)")
+    p.add_argument("--episodes", type=int, default=None, help="test episodes (default: the run's config)")
+    p.add_argument("--speeds", type=float, nargs="*", default=None, help="OOD set speeds in m/s")
+    p.add_argument("--out", default=None, help="output folder (default: next to the checkpoint)")
+    p.add_argument("--gif", default=None, help="also write one test episode as a GIF here")
+    p.add_argument("--episode", type=int, default=0, help="which test episode the GIF shows")
+    p.add_argument("--gif-speed", type=float, default=None, help="OOD speed for the GIF episode")
+    args = p.parse_args(argv)
+
+    path = Path(args.checkpoint)
+    if not path.exists():
+        raise SystemExit(f"no checkpoint at {path}")
+    net, cfg = load_agent(path)
+    if args.episodes is not None:
+        if args.episodes < 1:
+            raise SystemExit(f"--episodes={args.episodes} must be >= 1")
+        cfg.evaluation.num_episodes = args.episodes
+    if args.cv_safe is not None and not args.cv_safe > 0:
+        raise SystemExit(f"--cv-safe={args.cv_safe} must be > 0")
+    result = evaluate_agent(net, cfg, cv_safe=args.cv_safe, ood_speeds=args.speeds)
+    out = Path(args.out) if args.out else (path.parent if path.is_file() else path)
+    jpath, cpath = write_results(result, out)
+    ind = result["in_distribution"]
+    print(f"agent {cfg.agent.name} ({cfg.agent.num_members} members), {result['num_episodes']} test episodes")
+    for name, m in ind.items():
+        print(f"  in-distribution {name:16s} success {m['success_rate']:.2f}  collisions {m['collision_rate']:.2f}"
+              f"  fallback {m['fallback_rate']:.2f}  return {m['return']:+.3f}")
+    print(f"  c_v of the chosen action: mean {ind['greedy']['cv_mean']:.3f}, p99 {ind['greedy']['cv_p99']:.3f}"
+          f" -> suggested c_v^safe {result['suggested_cv_safe']}")
+    for v, row in result["ood"].items():
+        print(f"  ood {v:>4s} m/s  " + "  ".join(
+            f"{n}: coll {m['collision_rate']:.2f} fb {m['fallback_rate']:.2f}" for n, m in row.items()))
+    print(f"  ROC AUC of max c_v: {json.dumps(result['auc'])}")
+    print(f"wrote {jpath} and {cpath}")
+    if args.gif:
+        cv = result["cv_safe"] if math.isfinite(result["cv_safe"]) else math.inf
+        render_episode(net, cfg, args.gif, episode=args.episode, cv_safe=cv, ood_speed=args.gif_speed)
+        print(f"wrote {args.gif}")
+
+
+if __name__ == "__main__":
+    main()

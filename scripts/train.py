@@ -1,0 +1,26 @@
+"""Train an agent with Hydra.
+
+    python scripts/train.py                              # RPF, seed 0, the paper's numbers
+    python scripts/train.py agent=dqn seed=3             # the DQN baseline
+    python scripts/train.py experiment=quick             # the README's short run
+    python scripts/train.py -m seed=0,1,2,3,4 agent=rpf,dqn                       # a sequential sweep
+    python scripts/train.py -m seed=0,1 agent=rpf,dqn hydra/launcher=joblib       # parallel processes
+"""
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+import rpf_torchrl.config  # noqa: F401  (registers the schemas in the ConfigStore)
+from rpf_torchrl.train import train
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    print(OmegaConf.to_yaml(cfg, resolve=True))
+    final = train(cfg)
+    print({k: v for k, v in final.items() if k.startswith("eval/") or k in ("steps", "run_dir")})
+    return final["eval/return"]
+
+
+if __name__ == "__main__":
+    main()
