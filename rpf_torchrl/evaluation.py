@@ -264,6 +264,41 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
     return result
 
 
+ACTION_NAMES = ("take way", "give way", "follow car 1", "follow car 2", "follow car 3", "follow car 4", "a_safe")
+
+
+def render_episode(net: EnsembleQNetwork, cfg: Config, path: str | os.PathLike, *, episode: int = 0,
+                   cv_safe: float = math.inf, ood_speed: float | None = None, fps: int = 4) -> int:
+    """Write test episode ``episode`` (of the fixed test set) as a GIF, each frame showing the chosen
+    action and its c_v; returns the number of frames."""
+    from rpf_torchrl.envs import save_gif
+
+    n = cfg.evaluation.num_episodes
+    if not 0 <= episode < n:
+        raise ValueError(f"episode={episode} is outside [0, {n - 1}] (evaluation.num_episodes={n})")
+    env_cfg = cfg.env if ood_speed is None else replace(cfg.env, ood_speed=float(ood_speed))
+    env = IntersectionEnv(env_cfg, batch_size=[n], seed=cfg.evaluation.seed)
+    actor = make_gated_actor(net, cv_safe=cv_safe)
+    frames = []
+    with torch.no_grad():
+        td = env.reset()
+        for t in range(int(math.ceil(env_cfg.timeout * DECISION_HZ)) + 8):
+            td = actor(td)
+            a = int(td["action"][episode])
+            text = f"t={t / DECISION_HZ:5.2f} s  {ACTION_NAMES[a]}  c_v={float(td['action_cv'][episode]):.3f}"
+            frames.append(env.render(index=episode, text=text))
+            td = env.step(td)
+            nxt = td["next"]
+            if bool(nxt["done"][episode]):
+                outcome = "collision" if bool(nxt["collision"][episode]) else (
+                    "goal" if bool(nxt["goal_reached"][episode]) else "timeout")
+                frames.append(env.render(index=episode, text=f"{text}  -> {outcome}"))
+                break
+            td = nxt.exclude("reward", "done", "terminated", "truncated")
+    save_gif(frames, path, fps=fps)
+    return len(frames)
+
+
 def write_results(result: dict[str, Any], out_dir: str | os.PathLike, stem: str = "evaluation") -> tuple[Path, Path]:
     """Write the result as JSON and a flat CSV (one row per distribution x policy)."""
     out_dir = Path(out_dir)
@@ -285,4 +320,5 @@ def write_results(result: dict[str, Any], out_dir: str | os.PathLike, stem: str 
     return jpath, cpath
 
 
-__all__ = ["Episodes", "TestSet", "evaluate_agent", "load_agent", "roc_auc", "suggest_cv_safe", "write_results"]
+__all__ = ["ACTION_NAMES", "Episodes", "TestSet", "evaluate_agent", "load_agent", "render_episode", "roc_auc",
+           "suggest_cv_safe", "write_results"]

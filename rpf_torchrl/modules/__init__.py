@@ -1,15 +1,31 @@
 """Networks and actors: the batched K-member RPF ensemble Q-network and the policies built on it."""
 
+from rpf_torchrl.modules.actors import (
+    FALLBACK_ACTION,
+    ConfidenceGatedQValueModule,
+    ThompsonQValueModule,
+    make_dqn_actor,
+    make_gated_actor,
+    make_thompson_actor,
+)
 from rpf_torchrl.modules.ensemble import (
     EnsembleLinear,
     EnsembleQNetwork,
     EnsembleQNetworkMode,
     make_ensemble_value_module,
 )
+from rpf_torchrl.modules.transforms import SampleEnsembleMember
 
 __all__ = [
+    "FALLBACK_ACTION",
+    "ConfidenceGatedQValueModule",
     "EnsembleLinear",
     "EnsembleQNetwork",
     "EnsembleQNetworkMode",
+    "SampleEnsembleMember",
+    "ThompsonQValueModule",
+    "make_dqn_actor",
     "make_ensemble_value_module",
+    "make_gated_actor",
+    "make_thompson_actor",
 ]
