@@ -366,14 +366,15 @@ class Trainer:
                 self._update(due - self.updates)
                 self.wall_time += time.perf_counter() - t0
                 bar.update(n_new)
+                if self.steps // self.cfg.logger.log_interval > prev // self.cfg.logger.log_interval:
+                    now = time.perf_counter()
+                    sps = (self.steps - last_log_steps) / max(now - last_log_time, 1e-9)
+                    self._flush_train_log(sps)
                 if self.steps // ecfg.interval > prev // ecfg.interval or self.steps >= tcfg.total_steps:
                     row = self.evaluate()
                     bar.set_postfix(success=f"{row['eval/success_rate']:.2f}")
                 if self.steps // self.cfg.logger.log_interval > prev // self.cfg.logger.log_interval:
-                    now = time.perf_counter()
-                    sps = (self.steps - last_log_steps) / max(now - last_log_time, 1e-9)
-                    last_log_time, last_log_steps = now, self.steps
-                    self._flush_train_log(sps)
+                    last_log_time, last_log_steps = time.perf_counter(), self.steps  # windows exclude evaluations
                 if (self.steps // tcfg.checkpoint_interval > prev // tcfg.checkpoint_interval
                         or self.steps >= tcfg.total_steps):
                     self.save_checkpoint()

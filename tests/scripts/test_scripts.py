@@ -1,0 +1,65 @@
+"""Smoke tests of the entry scripts: train (single run and joblib multirun), evaluate, bench dispatch."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ["training=debug", "training.total_steps=300", "evaluation.interval=300", "evaluation.num_episodes=4",
+        "logger.progress_bar=false"]
+
+
+def _run(args, **kw):
+    proc = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=600, **kw)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run") / "rpf_seed1"
+    proc = _run(["scripts/train.py", *TINY, "seed=1", f"hydra.run.dir={run_dir}"])
+    assert "num_members: 10" in proc.stdout  # the script prints the resolved config
+    return run_dir
+
+
+def test_train_script_writes_a_run_folder(trained_run):
+    assert (trained_run / "metrics.csv").exists()
+    assert (trained_run / "agent.pt").exists()
+    assert (trained_run / ".hydra" / "config.yaml").exists()
+
+
+def test_train_script_rejects_bad_values_before_training(tmp_path):
+    proc = subprocess.run([sys.executable, "scripts/train.py", *TINY, "agent.p_add=0", f"hydra.run.dir={tmp_path}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "agent.p_add=0" in proc.stderr + proc.stdout
+    assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_evaluate_script_on_a_tiny_run(trained_run, tmp_path):
+    gif = tmp_path / "episode.gif"
+    proc = _run(["scripts/evaluate.py", str(trained_run), "--episodes", "4", "--speeds", "12", "20",
+                 "--gif", str(gif), "--episode", "1"])
+    result = json.loads((trained_run / "evaluation.json").read_text())
+    assert set(result["in_distribution"]) == {"greedy", "gated", "gated_suggested"}
+    assert set(result["ood"]) == {"12", "20"}
+    assert result["suggested_cv_safe"] > 0
+    assert (trained_run / "evaluation.csv").exists()
+    assert gif.exists() and gif.stat().st_size > 1000
+    assert "suggested c_v^safe" in proc.stdout
+
+
+def test_multirun_with_joblib_launcher(tmp_path):
+    _run(["scripts/train.py", "-m", *TINY, "seed=1,2", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+          f"hydra.sweep.dir={tmp_path}"])
+    for seed in (1, 2):
+        assert (tmp_path / f"rpf_seed{seed}" / "metrics.csv").exists()
+
+
+def test_bench_rejects_unknown_suite():
+    proc = subprocess.run([sys.executable, "scripts/bench.py", "nope"], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode != 0 and "usage" in proc.stderr + proc.stdout

@@ -1,0 +1,116 @@
+"""Config composition: paper defaults, the dqn variant, and bad values rejected before training."""
+
+import math
+import re
+from pathlib import Path
+
+import pytest
+from hydra.errors import ConfigCompositionException, HydraException
+from omegaconf.errors import ValidationError
+
+from rpf_torchrl.config import Config, compose, to_config
+
+CONF = Path(__file__).resolve().parent.parent / "conf"
+
+
+def test_defaults_are_the_papers_numbers():
+    cfg = to_config(compose())
+    a, t, e = cfg.agent, cfg.training, cfg.evaluation
+    assert (a.name, a.num_members, a.prior_scale, a.p_add, a.exploration) == ("rpf", 10, 1.0, 0.5, "thompson")
+    assert (a.gamma, a.lr, a.batch_size, a.target_update_interval, a.huber_delta) == (0.99, 5e-4, 32, 20_000, 10.0)
+    assert a.cv_safe == 0.2 and a.double_dqn and a.network.dueling
+    assert list(a.network.slot_hidden) == [32, 16] and a.network.ego_hidden == 16 and a.network.joint_hidden == 64
+    assert (t.total_steps, t.learning_starts, t.replay_capacity, t.updates_per_step) == (3_000_000, 50_000, 500_000, 1)
+    assert (e.interval, e.num_episodes) == (50_000, 100)
+    assert [float(v) for v in e.ood_speeds] == [float(v) for v in range(10, 21)]
+
+
+def test_dqn_is_a_config_not_a_fork():
+    a = to_config(compose(["agent=dqn"])).agent
+    assert (a.num_members, a.prior_scale, a.p_add, a.exploration) == (1, 0.0, 1.0, "egreedy")
+    assert (a.eps_init, a.eps_end, a.eps_annealing_steps) == (1.0, 0.05, 1_000_000)
+    assert math.isinf(a.cv_safe)
+
+
+def test_paper_preset_and_debug_training():
+    cfg = to_config(compose(["experiment=paper"]))
+    assert cfg.training.total_steps == 3_000_000 and cfg.experiment_name == "paper"
+    dbg = to_config(compose(["training=debug"]))
+    assert dbg.training.total_steps < 10_000
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("agent.num_members=0", "agent.num_members"),
+        ("agent.p_add=1.5", "agent.p_add"),
+        ("agent.p_add=0", "agent.p_add"),
+        ("agent.cv_safe=0", "agent.cv_safe"),
+        ("agent.cv_safe=-0.1", "agent.cv_safe"),
+        ("agent.lr=-1e-3", "agent.lr"),
+        ("agent.gamma=1.5", "agent.gamma"),
+        ("agent.name=ppo", "agent.name"),
+        ("training.learning_starts=-1", "training.learning_starts"),
+        ("training.checkpoint_interval=7", "training.checkpoint_interval"),
+        ("evaluation.num_episodes=0", "evaluation.num_episodes"),
+        ("logger.backend=wandb", "logger.backend"),
+    ],
+)
+def test_out_of_range_values_name_the_key(override, key):
+    cfg = compose([override])
+    with pytest.raises(ValueError, match=re.escape(key)):
+        to_config(cfg)
+
+
+def test_wrong_type_is_rejected_at_compose_time():
+    with pytest.raises((ValidationError, ConfigCompositionException, HydraException)):
+        compose(["agent.num_members=ten"])
+
+
+def test_unknown_agent_is_rejected_at_compose_time():
+    with pytest.raises((ConfigCompositionException, HydraException), match="agent"):
+        compose(["agent=ppo"])
+
+
+def test_unknown_key_is_rejected():
+    with pytest.raises((ConfigCompositionException, HydraException)):
+        compose(["agent.not_a_key=1"])
+
+
+def test_env_range_errors_come_through_the_config():
+    with pytest.raises(ValueError, match=r"env\.stop_probability"):
+        to_config(compose(["env.stop_probability=1.5"]))
+
+
+def test_training_seed_must_differ_from_the_test_set_seed():
+    with pytest.raises(ValueError, match="evaluation.seed"):
+        to_config(compose(["seed=20200920"]))
+
+
+def test_train_rejects_bad_config_before_building_anything(monkeypatch, tmp_path):
+    import rpf_torchrl.train as train_mod
+
+    def boom(*a, **k):  # pragma: no cover - must not be reached
+        raise AssertionError("Trainer was built from an invalid config")
+
+    monkeypatch.setattr(train_mod, "Trainer", boom)
+    with pytest.raises(ValueError, match="agent.p_add"):
+        train_mod.train(compose(["agent.p_add=2"]), run_dir=tmp_path)
+
+
+def test_every_yaml_key_has_a_comment():
+    missing = []
+    for path in CONF.rglob("*.yaml"):
+        for i, line in enumerate(path.read_text().splitlines(), 1):
+            stripped = line.strip()
+            if not stripped or stripped.startswith("#") or stripped.startswith("- "):
+                continue
+            if re.match(r"^[\w./]+:", stripped) and "#" not in line:
+                if stripped.endswith(":"):  # a mapping header (its children are commented)
+                    continue
+                missing.append(f"{path.relative_to(CONF)}:{i}: {stripped}")
+    assert not missing, "yaml keys without a one-line comment:\n" + "\n".join(missing)
+
+
+def test_config_schema_is_the_dataclass():
+    assert isinstance(to_config(compose()), Config)
