@@ -1,0 +1,30 @@
+"""Make the paper's result figures (Fig. 5-8) from a sweep folder of ``<agent>_seed<seed>`` runs.
+
+    python scripts/plot.py outputs/paper_runs                   # figures into outputs/paper_runs/figures
+    python scripts/plot.py outputs/x/multirun --out figs        # any depth; figures into figs/
+
+Figures whose inputs are missing (e.g. no evaluation.json yet) are skipped with the reason.
+"""
+
+import argparse
+from pathlib import Path
+
+from rpf_torchrl.plotting import plot_all
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("sweep", help="folder holding <agent>_seed<seed>/metrics.csv (searched recursively)")
+    p.add_argument("--out", default=None, help="output folder (default: SWEEP/figures)")
+    args = p.parse_args(argv)
+    try:
+        paths = plot_all(args.sweep, Path(args.sweep) / "figures" if args.out is None else args.out)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}")
+    for path in paths:
+        print(path)
+    return paths
+
+
+if __name__ == "__main__":
+    main()
