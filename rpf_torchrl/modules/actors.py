@@ -1,0 +1,372 @@
+"""Action selection on top of :class:`~rpf_torchrl.modules.EnsembleQNetwork`.
+
+* :class:`ThompsonQValueModule` / :func:`make_thompson_actor` — training policy of the ensemble RPF
+  agent (paper Alg. 1): greedy w.r.t. member ν, ν drawn once per episode (``SampleEnsembleMember``).
+* :class:`ConfidenceGatedQValueModule` / :func:`make_gated_actor` — evaluation policy (paper Eq. 6,
+  Sect. II-C): argmax of the ensemble-mean Q among actions with ``c_v < cv_safe``, else ``a_safe``.
+* :func:`make_dqn_actor` — DQN baseline: mean-greedy (K=1) followed by TorchRL's ε-greedy
+  :class:`~torchrl.modules.EGreedyModule` with mask-aware random actions.
+
+Every module masks unavailable actions (``action_mask`` False) with ``-inf``: they are never chosen.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torch import Tensor
+from torchrl.data import Categorical
+from torchrl.modules import EGreedyModule
+
+from rpf_torchrl.modules.ensemble import EnsembleQNetwork, make_ensemble_value_module
+
+__all__ = [
+    "FALLBACK_ACTION",
+    "ThompsonQValueModule",
+    "ConfidenceGatedQValueModule",
+    "make_thompson_actor",
+    "make_gated_actor",
+    "make_dqn_actor",
+]
+
+# Same value as the env's constant (not imported on purpose: modules do not depend on envs/).
+FALLBACK_ACTION = 6
+
+
+class _KeyedModule(TensorDictModuleBase):
+    """Key bookkeeping shared by the action-selection modules (TorchRL-style ``set_keys``)."""
+
+    _in_key_names: tuple[str, ...] = ()
+    _out_key_names: tuple[str, ...] = ()
+
+    def _init_keys(self, **keys) -> None:
+        for name, key in keys.items():
+            setattr(self, name, key)
+        self._update_in_out_keys()
+
+    def _update_in_out_keys(self) -> None:
+        self.in_keys = [getattr(self, n) for n in self._in_key_names if getattr(self, n) is not None]
+        self.out_keys = [getattr(self, n) for n in self._out_key_names if getattr(self, n) is not None]
+
+    def set_keys(self, **kwargs):
+        """Remap keys, e.g. ``module.set_keys(action_mask_key="mask")``; returns ``self``."""
+        valid = set(self._in_key_names) | set(self._out_key_names)
+        for name, key in kwargs.items():
+            if name not in valid:
+                raise ValueError(f"{type(self).__name__}.set_keys: unknown key name {name!r}; valid: {sorted(valid)}")
+            setattr(self, name, key)
+        self._update_in_out_keys()
+        return self
+
+    def _mask_BA(self, tensordict: TensorDictBase, q_BA: Tensor) -> Tensor:
+        if self.action_mask_key is None:
+            return torch.ones(q_BA.shape, dtype=torch.bool, device=q_BA.device)
+        mask_BA = tensordict.get(self.action_mask_key)
+        if mask_BA.shape != q_BA.shape:
+            raise ValueError(
+                f"{self.action_mask_key!r} has shape {tuple(mask_BA.shape)}, expected {tuple(q_BA.shape)}"
+            )
+        return mask_BA.to(torch.bool)
+
+
+def _masked_argmax(values_BA: Tensor, allowed_BA: Tensor) -> Tensor:
+    """argmax over the last dim among ``allowed`` entries (first index on ties)."""
+    return values_BA.masked_fill(~allowed_BA, -math.inf).argmax(dim=-1)
+
+
+class ThompsonQValueModule(_KeyedModule):
+    """Greedy action of the episode's ensemble member ν among available actions.
+
+    Reads:
+        * ``action_value_key`` ``[*B, K, A]`` float (``"action_value"``),
+        * ``ensemble_index_key`` ``[*B]`` int64 in ``{0..K−1}`` (``"ensemble_index"``),
+        * ``action_mask_key`` ``[*B, A]`` bool (``"action_mask"``; ``None`` = all available).
+
+    Writes:
+        * ``action_key`` ``[*B]`` int64 (``"action"``) = ``argmax_{a available} Q_ν(s, a)``.
+
+    All constructor args are keyword-only key names; remap later with :meth:`set_keys`.
+
+    >>> from tensordict import TensorDict
+    >>> q_BKA = torch.tensor([[[0., 1., 2.], [5., 1., 0.]]])          # B=1, K=2, A=3
+    >>> td = TensorDict(action_value=q_BKA, ensemble_index=torch.tensor([1]),
+    ...                 action_mask=torch.tensor([[False, True, True]]), batch_size=[1])
+    >>> ThompsonQValueModule()(td)["action"]
+    tensor([1])
+    """
+
+    _in_key_names = ("action_value_key", "ensemble_index_key", "action_mask_key")
+    _out_key_names = ("action_key",)
+
+    def __init__(
+        self,
+        *,
+        action_value_key="action_value",
+        ensemble_index_key="ensemble_index",
+        action_mask_key="action_mask",
+        action_key="action",
+    ) -> None:
+        super().__init__()
+        self._init_keys(
+            action_value_key=action_value_key,
+            ensemble_index_key=ensemble_index_key,
+            action_mask_key=action_mask_key,
+            action_key=action_key,
+        )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q_BKA = tensordict.get(self.action_value_key)
+        idx_B = tensordict.get(self.ensemble_index_key).to(torch.int64)
+        K, A = q_BKA.shape[-2:]
+        if idx_B.shape != q_BKA.shape[:-2]:
+            raise ValueError(
+                f"{self.ensemble_index_key!r} has shape {tuple(idx_B.shape)}, expected {tuple(q_BKA.shape[:-2])}"
+            )
+        if idx_B.numel() and (idx_B.min() < 0 or idx_B.max() >= K):
+            raise ValueError(f"{self.ensemble_index_key!r} must be in [0, {K - 1}], got {idx_B}")
+        gather_B1A = idx_B[..., None, None].expand(*idx_B.shape, 1, A)
+        q_BA = q_BKA.gather(-2, gather_B1A).squeeze(-2)
+        action_B = _masked_argmax(q_BA, self._mask_BA(tensordict, q_BA))
+        tensordict.set(self.action_key, action_B)
+        return tensordict
+
+
+class ConfidenceGatedQValueModule(_KeyedModule):
+    """Mean-greedy action subject to the confidence criterion ``c_v < cv_safe`` (paper Eq. 6).
+
+    Per action ``a``: ``mean = (1/K) Σ_k Q_k(s, a)``, ``std`` the *population* std over members
+    (ddof=0, i.e. ``sqrt((1/K) Σ_k (Q_k − mean)²)``), and ``c_v = std / max(|mean|, eps)``, clamped to
+    the dtype's largest finite value: no NaN, no inf, no division by zero; a (near-)zero mean with
+    nonzero std gives a huge c_v (uncertain), K = 1 gives std = 0 hence c_v = 0.
+
+    The chosen action is ``argmax mean`` over actions that are available (``action_mask``) *and* have
+    ``c_v < cv_safe`` (strict, as in Eq. 6). If no available action qualifies, ``action =
+    fallback_action`` (a_safe) and ``fallback_used = True``. ``cv_safe = inf`` is the plain masked
+    mean-greedy policy (never falls back while some action is available).
+
+    Reads:
+        * ``action_value_key`` ``[*B, K, A]`` float (``"action_value"``),
+        * ``action_mask_key`` ``[*B, A]`` bool (``"action_mask"``; ``None`` = all available).
+
+    Writes:
+        * ``action_key`` ``[*B]`` int64 (``"action"``), in ``{0..A−1} ∪ {fallback_action}``,
+        * ``cv_key`` ``[*B, A]`` float (``"cv"``),
+        * ``fallback_used_key`` ``[*B]`` bool (``"fallback_used"``),
+        * ``action_cv_key`` ``[*B]`` float (``"action_cv"``): c_v of the *recommended* action, i.e. the
+          mean-greedy available action before gating (the paper's "c_v of the chosen action", Fig. 6).
+
+    Args (keyword-only): ``cv_safe`` (> 0, paper: 0.2), ``fallback_action`` (6), ``eps`` (> 0) and the
+    key names above (``None`` for ``cv_key``/``action_cv_key``/``fallback_used_key`` skips writing it).
+
+    >>> from tensordict import TensorDict
+    >>> q_BKA = torch.tensor([[[1.0, 2.0], [1.2, 4.0]],   # cv = [0.0909, 0.3333]: action 1 rejected
+    ...                       [[1.0, 2.5], [3.0, 2.5]]])  # cv = [0.5, 0.0]
+    >>> td = TensorDict(action_value=q_BKA, action_mask=torch.ones(2, 2, dtype=torch.bool), batch_size=[2])
+    >>> out = ConfidenceGatedQValueModule(cv_safe=0.2)(td)
+    >>> out["action"], out["fallback_used"], out["action_cv"]
+    (tensor([0, 1]), tensor([False, False]), tensor([0.3333, 0.0000]))
+    >>> out["cv"]
+    tensor([[0.0909, 0.3333],
+            [0.5000, 0.0000]])
+    >>> out = ConfidenceGatedQValueModule(cv_safe=0.05)(td)  # row 0: nothing confident enough -> a_safe
+    >>> out["action"], out["fallback_used"]
+    (tensor([6, 1]), tensor([ True, False]))
+    """
+
+    _in_key_names = ("action_value_key", "action_mask_key")
+    _out_key_names = ("action_key", "cv_key", "fallback_used_key", "action_cv_key")
+
+    def __init__(
+        self,
+        *,
+        cv_safe: float = 0.2,
+        fallback_action: int = FALLBACK_ACTION,
+        eps: float = 1e-8,
+        action_value_key="action_value",
+        action_mask_key="action_mask",
+        action_key="action",
+        cv_key="cv",
+        fallback_used_key="fallback_used",
+        action_cv_key="action_cv",
+    ) -> None:
+        super().__init__()
+        cv_safe = float(cv_safe)
+        if not cv_safe > 0.0:  # also rejects NaN
+            raise ValueError(f"cv_safe must be > 0 (float('inf') disables the gate), got {cv_safe!r}")
+        eps = float(eps)
+        if not (eps > 0.0 and math.isfinite(eps)):
+            raise ValueError(f"eps must be a finite float > 0, got {eps!r}")
+        if isinstance(fallback_action, bool) or not isinstance(fallback_action, int) or fallback_action < 0:
+            raise ValueError(f"fallback_action must be an int >= 0, got {fallback_action!r}")
+        self.cv_safe = cv_safe
+        self.fallback_action = fallback_action
+        self.eps = eps
+        self._init_keys(
+            action_value_key=action_value_key,
+            action_mask_key=action_mask_key,
+            action_key=action_key,
+            cv_key=cv_key,
+            fallback_used_key=fallback_used_key,
+            action_cv_key=action_cv_key,
+        )
+
+    def coefficient_of_variation(self, q_BKA: Tensor) -> tuple[Tensor, Tensor]:
+        """``(mean_BA, cv_BA)`` over the member dim ``-2`` (population std, guarded denominator)."""
+        mean_BA = q_BKA.mean(dim=-2)
+        std_BA = q_BKA.std(dim=-2, correction=0)
+        cv_BA = std_BA / mean_BA.abs().clamp_min(self.eps)
+        return mean_BA, cv_BA.clamp(max=torch.finfo(cv_BA.dtype).max)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q_BKA = tensordict.get(self.action_value_key)
+        mean_BA, cv_BA = self.coefficient_of_variation(q_BKA)
+        available_BA = self._mask_BA(tensordict, mean_BA)
+        confident_BA = available_BA & (cv_BA < self.cv_safe)
+        gated_B = _masked_argmax(mean_BA, confident_BA)
+        fallback_B = ~confident_BA.any(dim=-1)
+        action_B = torch.where(fallback_B, torch.full_like(gated_B, self.fallback_action), gated_B)
+        tensordict.set(self.action_key, action_B)
+        if self.cv_key is not None:
+            tensordict.set(self.cv_key, cv_BA)
+        if self.fallback_used_key is not None:
+            tensordict.set(self.fallback_used_key, fallback_B)
+        if self.action_cv_key is not None:
+            recommended_B = _masked_argmax(mean_BA, available_BA)
+            tensordict.set(self.action_cv_key, cv_BA.gather(-1, recommended_B.unsqueeze(-1)).squeeze(-1))
+        return tensordict
+
+    def extra_repr(self) -> str:
+        return f"cv_safe={self.cv_safe}, fallback_action={self.fallback_action}, eps={self.eps}"
+
+
+def make_thompson_actor(
+    net: EnsembleQNetwork,
+    *,
+    observation_key="observation",
+    action_value_key="action_value",
+    ensemble_index_key="ensemble_index",
+    action_mask_key="action_mask",
+    action_key="action",
+) -> TensorDictSequential:
+    """Training actor of the ensemble RPF agent: ``TensorDictSequential(value module, Thompson)``.
+
+    Reads ``observation [*B, 27]``, ``ensemble_index [*B]``, ``action_mask [*B, 6]``; writes
+    ``action_value [*B, K, 6]`` and ``action [*B]``. The env must carry ``ensemble_index``
+    (:class:`~rpf_torchrl.modules.SampleEnsembleMember`).
+
+    >>> from tensordict import TensorDict
+    >>> actor = make_thompson_actor(EnsembleQNetwork(num_members=3))
+    >>> td = TensorDict(observation=torch.zeros(4, 27), ensemble_index=torch.tensor([0, 1, 2, 0]),
+    ...                 action_mask=torch.ones(4, 6, dtype=torch.bool), batch_size=[4])
+    >>> actor(td)["action"].shape
+    torch.Size([4])
+    """
+    return TensorDictSequential(
+        make_ensemble_value_module(
+            net, member_aligned=False, observation_key=observation_key, action_value_key=action_value_key
+        ),
+        ThompsonQValueModule(
+            action_value_key=action_value_key,
+            ensemble_index_key=ensemble_index_key,
+            action_mask_key=action_mask_key,
+            action_key=action_key,
+        ),
+    )
+
+
+def make_gated_actor(
+    net: EnsembleQNetwork,
+    *,
+    cv_safe: float = 0.2,
+    fallback_action: int = FALLBACK_ACTION,
+    eps: float = 1e-8,
+    observation_key="observation",
+    action_value_key="action_value",
+    action_mask_key="action_mask",
+    action_key="action",
+) -> TensorDictSequential:
+    """Evaluation actor (paper Eq. 6): ``TensorDictSequential(value module, ConfidenceGatedQValueModule)``.
+
+    Reads ``observation``, ``action_mask``; writes ``action_value``, ``action``, ``cv``,
+    ``fallback_used``, ``action_cv`` (shapes as in :class:`ConfidenceGatedQValueModule`).
+    ``cv_safe=float("inf")`` gives the ungated mean-greedy policy (also the DQN's greedy test policy).
+
+    >>> from tensordict import TensorDict
+    >>> actor = make_gated_actor(EnsembleQNetwork(num_members=3), cv_safe=float("inf"))
+    >>> td = actor(TensorDict(observation=torch.zeros(2, 27), action_mask=torch.ones(2, 6, dtype=torch.bool),
+    ...                       batch_size=[2]))
+    >>> td["action"].shape, td["cv"].shape, td["fallback_used"].any().item()
+    (torch.Size([2]), torch.Size([2, 6]), False)
+    """
+    return TensorDictSequential(
+        make_ensemble_value_module(
+            net, member_aligned=False, observation_key=observation_key, action_value_key=action_value_key
+        ),
+        ConfidenceGatedQValueModule(
+            cv_safe=cv_safe,
+            fallback_action=fallback_action,
+            eps=eps,
+            action_value_key=action_value_key,
+            action_mask_key=action_mask_key,
+            action_key=action_key,
+        ),
+    )
+
+
+def make_dqn_actor(
+    net: EnsembleQNetwork,
+    *,
+    eps_init: float = 1.0,
+    eps_end: float = 0.05,
+    annealing_num_steps: int = 1_000_000,
+    observation_key="observation",
+    action_value_key="action_value",
+    action_mask_key="action_mask",
+    action_key="action",
+) -> TensorDictSequential:
+    """DQN-baseline training actor: mean-greedy (``cv_safe=inf``) then TorchRL's ε-greedy.
+
+    ``TensorDictSequential(value module, ConfidenceGatedQValueModule(cv_safe=inf), EGreedyModule)``.
+    The :class:`~torchrl.modules.EGreedyModule` is ``actor[-1]``: call ``actor[-1].step(n)`` after
+    ``n`` env steps to anneal ε linearly from ``eps_init`` to ``eps_end`` over ``annealing_num_steps``
+    (paper Table II: 1 → 0.05 over 1e6). Random actions are drawn uniformly among the *available*
+    learned actions (spec ``Categorical(net.n_actions)`` with ``action_mask``); they never include the
+    fallback. Randomness uses the global torch RNG (seed with ``torch.manual_seed``). Under
+    ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the ε step is skipped (greedy test policy).
+    ε is a buffer, so it is in ``actor.state_dict()``.
+
+    Reads ``observation``, ``action_mask``; writes ``action_value``, ``action``, ``cv``,
+    ``fallback_used``, ``action_cv``.
+
+    >>> from tensordict import TensorDict
+    >>> actor = make_dqn_actor(EnsembleQNetwork(num_members=1, prior_scale=0.0), annealing_num_steps=10)
+    >>> actor[-1].step(10); round(actor[-1].eps.item(), 4)
+    0.05
+    >>> mask = torch.zeros(5, 6, dtype=torch.bool); mask[:, 3] = True
+    >>> actor(TensorDict(observation=torch.zeros(5, 27), action_mask=mask, batch_size=[5]))["action"]
+    tensor([3, 3, 3, 3, 3])
+    """
+    gate = ConfidenceGatedQValueModule(
+        cv_safe=math.inf,
+        action_value_key=action_value_key,
+        action_mask_key=action_mask_key,
+        action_key=action_key,
+    )
+    egreedy = EGreedyModule(
+        spec=Categorical(net.n_actions, dtype=torch.int64),
+        eps_init=float(eps_init),
+        eps_end=float(eps_end),
+        annealing_num_steps=annealing_num_steps,
+        action_key=action_key,
+        action_mask_key=action_mask_key,
+    )
+    return TensorDictSequential(
+        make_ensemble_value_module(
+            net, member_aligned=False, observation_key=observation_key, action_value_key=action_value_key
+        ),
+        gate,
+        egreedy,
+    )

@@ -1,0 +1,303 @@
+"""Thompson, confidence-gated and DQN ε-greedy actors: masking, gating vs. brute force, c_v guards."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ExplorationType, TransformedEnv, set_exploration_type
+from torchrl.modules import EGreedyModule
+
+from rpf_torchrl.modules import (
+    FALLBACK_ACTION,
+    ConfidenceGatedQValueModule,
+    EnsembleQNetwork,
+    SampleEnsembleMember,
+    ThompsonQValueModule,
+    make_dqn_actor,
+    make_gated_actor,
+    make_thompson_actor,
+)
+
+A = 6
+BATCHES = [(), (7,), (3, 4)]
+
+
+def _random_mask(batch, gen, p=0.5, allow_empty=False):
+    mask = torch.rand(*batch, A, generator=gen) < p
+    if not allow_empty:
+        # at least one available action per row
+        first = torch.randint(0, A, batch, generator=gen)
+        mask |= torch.nn.functional.one_hot(first, A).bool()
+    return mask
+
+
+def _adversarial_q(batch, K, mask, gen):
+    """Q-values where every masked action beats every available one (masking must matter)."""
+    q = torch.randn(*batch, K, A, generator=gen)
+    return torch.where(mask.unsqueeze(-2), q, q.abs() + 100.0)
+
+
+def _td(batch, **kw):
+    return TensorDict(kw, batch_size=batch)
+
+
+# ------------------------------------------------------------------ Thompson
+@pytest.mark.parametrize("batch", BATCHES)
+def test_thompson_matches_brute_force_and_respects_mask(batch):
+    gen = torch.Generator().manual_seed(0)
+    K = 5
+    for _ in range(20):
+        mask = _random_mask(batch, gen)
+        q = _adversarial_q(batch, K, mask, gen)
+        idx = torch.randint(0, K, batch, generator=gen)
+        action = ThompsonQValueModule()(_td(batch, action_value=q, ensemble_index=idx, action_mask=mask))["action"]
+        assert action.shape == batch and action.dtype == torch.int64
+        q_flat, m_flat, i_flat = q.reshape(-1, K, A), mask.reshape(-1, A), idx.reshape(-1)
+        for n, a in enumerate(action.reshape(-1).tolist()):
+            avail = [b for b in range(A) if m_flat[n, b]]
+            assert a in avail
+            assert a == max(avail, key=lambda b: q_flat[n, i_flat[n], b].item())
+
+
+def test_thompson_uses_member_nu():
+    q = torch.zeros(3, A)
+    q[0, 2] = q[1, 4] = q[2, 0] = 1.0  # member k prefers a different action
+    mask = torch.ones(A, dtype=torch.bool)
+    picks = [ThompsonQValueModule()(_td((), action_value=q, ensemble_index=torch.tensor(k), action_mask=mask))["action"].item()
+             for k in range(3)]
+    assert picks == [2, 4, 0]
+
+
+def test_thompson_validates_index_and_remaps_keys():
+    q = torch.zeros(2, 3, A)
+    mask = torch.ones(2, A, dtype=torch.bool)
+    with pytest.raises(ValueError, match="ensemble_index"):
+        ThompsonQValueModule()(_td((2,), action_value=q, ensemble_index=torch.tensor([0, 3]), action_mask=mask))
+    mod = ThompsonQValueModule().set_keys(action_value_key="q", ensemble_index_key="nu", action_key="act")
+    assert set(mod.in_keys) == {"q", "nu", "action_mask"} and mod.out_keys == ["act"]
+    out = mod(_td((2,), q=q, nu=torch.tensor([0, 2]), action_mask=mask))
+    assert "act" in out.keys() and "action" not in out.keys()
+    with pytest.raises(ValueError, match="unknown key"):
+        mod.set_keys(foo="bar")
+
+
+# ------------------------------------------------------------------ confidence gate
+def _gate_reference(q_KA, mask_A, cv_safe, eps=1e-8, fallback=FALLBACK_ACTION):
+    K = q_KA.shape[0]
+    qs = q_KA.tolist()
+    means, cvs = [], []
+    for a in range(A):
+        col = [qs[k][a] for k in range(K)]
+        m = sum(col) / K
+        s = math.sqrt(sum((x - m) ** 2 for x in col) / K)
+        means.append(m)
+        cvs.append(s / max(abs(m), eps))
+    avail = [a for a in range(A) if mask_A[a]]
+    ok = [a for a in avail if cvs[a] < cv_safe]
+    recommended = max(avail, key=lambda a: means[a]) if avail else None
+    if not ok:
+        return fallback, True, cvs, recommended
+    return max(ok, key=lambda a: means[a]), False, cvs, recommended
+
+
+def _gate_inputs(batch, K, gen, dtype=torch.float64):
+    mean = torch.rand(*batch, 1, A, generator=gen, dtype=dtype) * 4 - 2
+    near_zero = torch.rand(*batch, 1, A, generator=gen) < 0.1
+    mean = torch.where(near_zero, mean * 1e-9, mean)
+    spread = torch.rand(*batch, 1, A, generator=gen, dtype=dtype) * 3.0 * mean.abs()
+    return mean + spread * torch.randn(*batch, K, A, generator=gen, dtype=dtype)
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+@pytest.mark.parametrize("cv_safe", [0.05, 0.2, 1.0])
+def test_gate_matches_brute_force(batch, cv_safe):
+    gen = torch.Generator().manual_seed(1)
+    K = 10
+    n_fallback = n_rows = 0
+    for _ in range(30):
+        q = _gate_inputs(batch, K, gen)
+        mask = _random_mask(batch, gen, allow_empty=True)
+        out = ConfidenceGatedQValueModule(cv_safe=cv_safe)(_td(batch, action_value=q, action_mask=mask))
+        assert out["action"].shape == batch and out["fallback_used"].shape == batch
+        assert out["cv"].shape == (*batch, A) and out["action_cv"].shape == batch
+        assert torch.isfinite(out["cv"]).all()
+        q_f, m_f = q.reshape(-1, K, A), mask.reshape(-1, A)
+        for n in range(q_f.shape[0]):
+            a_ref, fb_ref, cv_ref, rec = _gate_reference(q_f[n], m_f[n].tolist(), cv_safe)
+            assert out["action"].reshape(-1)[n].item() == a_ref
+            assert out["fallback_used"].reshape(-1)[n].item() == fb_ref
+            torch.testing.assert_close(out["cv"].reshape(-1, A)[n], torch.tensor(cv_ref, dtype=q.dtype), rtol=1e-9, atol=0)
+            if rec is not None:
+                assert out["action_cv"].reshape(-1)[n].item() == pytest.approx(cv_ref[rec], rel=1e-9)
+            n_fallback += fb_ref
+            n_rows += 1
+    assert 0 < n_fallback < n_rows  # both branches exercised
+
+
+def test_gate_never_picks_masked_or_uncertain_action():
+    gen = torch.Generator().manual_seed(2)
+    q = _adversarial_q((500,), 10, mask := _random_mask((500,), gen), gen)
+    out = ConfidenceGatedQValueModule(cv_safe=float("inf"))(_td((500,), action_value=q, action_mask=mask))
+    assert mask.gather(-1, out["action"].unsqueeze(-1)).all()
+    # a certain action with low mean beats an uncertain one with high mean
+    q = torch.tensor([[10.0, 1.0], [30.0, 1.0]]).T.reshape(2, 2)  # members x actions
+    q = torch.stack([torch.tensor([10.0, 30.0]), torch.tensor([1.0, 1.0])], dim=-1)
+    q = torch.cat([q, torch.zeros(2, A - 2)], dim=-1)
+    mask = torch.tensor([True, True, False, False, False, False])
+    out = ConfidenceGatedQValueModule(cv_safe=0.2)(_td((), action_value=q, action_mask=mask))
+    assert out["action"].item() == 1 and not out["fallback_used"]
+    assert out["action_cv"].item() == pytest.approx(0.5)  # c_v of the mean-greedy action 0
+
+
+def test_gate_near_zero_mean_is_finite_and_uncertain():
+    q = torch.zeros(4, A)
+    q[:, 0] = torch.tensor([1.0, -1.0, 1.0, -1.0])  # mean exactly 0, std 1
+    q[:, 1] = torch.tensor([1e-30, -1e-30, 1e-30, -1e-30])  # tiny mean and std
+    q[:, 2] = 0.0  # all zero: std 0 -> cv 0
+    q[:, 3] = torch.tensor([3e38, -3e38, 3e38, -3e38])  # would overflow without the clamp
+    mask = torch.tensor([True, False, False, True, False, False])
+    out = ConfidenceGatedQValueModule(cv_safe=0.2)(_td((), action_value=q, action_mask=mask))
+    cv = out["cv"]
+    assert torch.isfinite(cv).all() and not torch.isnan(cv).any()
+    assert cv[0] > 1e7 and cv[2] == 0 and cv[3] == torch.finfo(torch.float32).max
+    assert out["fallback_used"] and out["action"].item() == FALLBACK_ACTION
+    mask[2] = True  # the certain all-zero action now qualifies
+    out = ConfidenceGatedQValueModule(cv_safe=0.2)(_td((), action_value=q, action_mask=mask))
+    assert out["action"].item() == 2 and not out["fallback_used"]
+
+
+def test_gate_single_member_has_zero_cv():
+    gen = torch.Generator().manual_seed(3)
+    q = torch.randn(50, 1, A, generator=gen)
+    mask = _random_mask((50,), gen)
+    out = ConfidenceGatedQValueModule(cv_safe=1e-6)(_td((50,), action_value=q, action_mask=mask))
+    assert (out["cv"] == 0).all() and not out["fallback_used"].any()
+    expected = q.squeeze(1).masked_fill(~mask, -math.inf).argmax(-1)
+    assert torch.equal(out["action"], expected)
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+def test_gate_inf_is_masked_mean_argmax(batch):
+    gen = torch.Generator().manual_seed(4)
+    q = torch.randn(*batch, 10, A, generator=gen) * 5
+    mask = _random_mask(batch, gen)
+    out = ConfidenceGatedQValueModule(cv_safe=float("inf"))(_td(batch, action_value=q, action_mask=mask))
+    expected = q.mean(-2).masked_fill(~mask, -math.inf).argmax(-1)
+    assert torch.equal(out["action"], expected)
+    assert not out["fallback_used"].any()
+
+
+def test_gate_empty_mask_falls_back_and_validation():
+    q = torch.zeros(2, 3, A)
+    mask = torch.zeros(2, A, dtype=torch.bool)
+    out = ConfidenceGatedQValueModule(cv_safe=float("inf"), fallback_action=9)(_td((2,), action_value=q, action_mask=mask))
+    assert out["fallback_used"].all() and (out["action"] == 9).all()
+    for bad in (0.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="cv_safe"):
+            ConfidenceGatedQValueModule(cv_safe=bad)
+    with pytest.raises(ValueError, match="eps"):
+        ConfidenceGatedQValueModule(eps=0.0)
+    with pytest.raises(ValueError, match="fallback_action"):
+        ConfidenceGatedQValueModule(fallback_action=-1)
+
+
+def test_gate_keys_remappable():
+    mod = ConfidenceGatedQValueModule(cv_key=None, action_cv_key="acv").set_keys(action_mask_key="m", fallback_used_key="fb")
+    assert set(mod.in_keys) == {"action_value", "m"} and set(mod.out_keys) == {"action", "fb", "acv"}
+    out = mod(_td((2,), action_value=torch.rand(2, 3, A) + 1, m=torch.ones(2, A, dtype=torch.bool)))
+    assert {"fb", "acv"} <= set(out.keys()) and "cv" not in out.keys()
+
+
+# ------------------------------------------------------------------ actors on a network
+@pytest.mark.parametrize("batch", BATCHES)
+def test_thompson_and_gated_actors_on_network(batch):
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(5)
+    net = EnsembleQNetwork(num_members=4)
+    obs = torch.rand(*batch, 27, generator=gen) * 2 - 1
+    mask = _random_mask(batch, gen)
+    idx = torch.randint(0, 4, batch, generator=gen)
+    td = make_thompson_actor(net)(_td(batch, observation=obs, ensemble_index=idx, action_mask=mask))
+    q = net(obs)
+    expected = q.gather(-2, idx[..., None, None].expand(*batch, 1, A)).squeeze(-2).masked_fill(~mask, -math.inf).argmax(-1)
+    assert torch.equal(td["action"], expected) and td["action_value"].shape == (*batch, 4, A)
+    td = make_gated_actor(net, cv_safe=float("inf"))(_td(batch, observation=obs, action_mask=mask))
+    assert torch.equal(td["action"], q.mean(-2).masked_fill(~mask, -math.inf).argmax(-1))
+
+
+def test_thompson_actor_rollout_in_env(mock_env_cls):
+    torch.manual_seed(0)
+    env = TransformedEnv(mock_env_cls((8,)), SampleEnsembleMember(num_members=3, seed=0))
+    net = EnsembleQNetwork(num_members=3)
+    td = env.rollout(12, make_thompson_actor(net), break_when_any_done=False)
+    assert td["action_mask"].gather(-1, td["action"].unsqueeze(-1)).all()
+    gated = env.rollout(12, make_gated_actor(net, cv_safe=1e-3), break_when_any_done=False)
+    assert (gated["action"] == FALLBACK_ACTION).all() and gated["fallback_used"].all()  # env accepts a_safe
+
+
+# ------------------------------------------------------------------ DQN ε-greedy
+def _dqn_inputs(batch, seed):
+    gen = torch.Generator().manual_seed(seed)
+    mask = _random_mask(batch, gen)
+    return _td(batch, observation=torch.rand(*batch, 27, generator=gen) * 2 - 1, action_mask=mask), mask
+
+
+@pytest.mark.parametrize("batch", [(), (2000,), (40, 50)])
+def test_dqn_eps1_random_actions_respect_mask(batch):
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=1, prior_scale=0.0)
+    actor = make_dqn_actor(net)
+    assert isinstance(actor[-1], EGreedyModule) and actor[-1].eps.item() == 1.0
+    td, mask = _dqn_inputs(batch, 6)
+    greedy = make_gated_actor(net, cv_safe=float("inf"))(td.clone())["action"]
+    actions = torch.stack([actor(td.clone())["action"] for _ in range(5 if batch else 200)])
+    assert mask.expand(actions.shape + (A,)).gather(-1, actions.unsqueeze(-1)).all()
+    assert (actions != greedy).float().mean() > 0.2  # actually random
+
+
+def test_dqn_eps1_uniform_over_available_actions():
+    torch.manual_seed(0)
+    actor = make_dqn_actor(EnsembleQNetwork(num_members=1, prior_scale=0.0))
+    mask = torch.ones(6000, A, dtype=torch.bool)
+    mask[3000:] = torch.tensor([True, False, True, False, False, True])
+    td = _td((6000,), observation=torch.zeros(6000, 27), action_mask=mask)
+    actions = actor(td)["action"]
+    for rows, allowed in ((slice(0, 3000), range(A)), (slice(3000, None), (0, 2, 5))):
+        counts = torch.bincount(actions[rows], minlength=A).double()
+        assert counts[[a for a in range(A) if a not in allowed]].sum() == 0
+        expected = 3000 / len(allowed)
+        chi2 = ((counts[list(allowed)] - expected) ** 2 / expected).sum().item()
+        assert chi2 < 25.0, counts  # chi-square with <= 5 dof, p < 2e-4
+
+
+@pytest.mark.parametrize("batch", [(), (64,), (4, 8)])
+def test_dqn_eps0_and_deterministic_are_greedy(batch):
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=1, prior_scale=0.0)
+    td, mask = _dqn_inputs(batch, 7)
+    greedy = make_gated_actor(net, cv_safe=float("inf"))(td.clone())["action"]
+    eps0 = make_dqn_actor(net, eps_init=0.0, eps_end=0.0)
+    assert torch.equal(eps0(td.clone())["action"], greedy)
+    eps1 = make_dqn_actor(net)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert torch.equal(eps1(td.clone())["action"], greedy)
+
+
+def test_dqn_annealing_and_reproducible():
+    net = EnsembleQNetwork(num_members=1, prior_scale=0.0)
+    actor = make_dqn_actor(net, annealing_num_steps=100)
+    actor[-1].step(50)
+    assert actor[-1].eps.item() == pytest.approx(0.525, abs=1e-5)
+    actor[-1].step(100)
+    assert actor[-1].eps.item() == pytest.approx(0.05)
+    fresh = make_dqn_actor(net, annealing_num_steps=100)
+    fresh.load_state_dict(actor.state_dict())  # checkpoint/resume restores epsilon
+    assert fresh[-1].eps.item() == pytest.approx(0.05)
+    actor = make_dqn_actor(net, eps_init=0.5, eps_end=0.5)
+    td, _ = _dqn_inputs((500,), 8)
+    torch.manual_seed(11)
+    a1 = actor(td.clone())["action"]
+    torch.manual_seed(11)
+    a2 = actor(td.clone())["action"]
+    assert torch.equal(a1, a2)

@@ -1,0 +1,251 @@
+"""EnsembleQNetwork: shapes, modes, frozen priors, member independence, dueling head, validation."""
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rpf_torchrl.modules import EnsembleLinear, EnsembleQNetwork, make_ensemble_value_module
+
+OBS = 27
+A = 6
+
+
+def _obs(*shape, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(*shape, OBS, generator=g) * 2 - 1
+
+
+@pytest.fixture
+def net():
+    torch.manual_seed(0)
+    return EnsembleQNetwork(num_members=4)
+
+
+@pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
+def test_acting_mode_shapes(net, batch):
+    assert net(_obs(*batch)).shape == (*batch, 4, A)
+
+
+@pytest.mark.parametrize("batch", [(), (7,), (2, 3)])
+def test_member_aligned_shapes(net, batch):
+    assert net(_obs(4, *batch), member_aligned=True).shape == (4, *batch, A)
+
+
+def test_member_aligned_requires_leading_K(net):
+    with pytest.raises(ValueError, match="K=4"):
+        net(_obs(3, 5), member_aligned=True)
+    with pytest.raises(ValueError, match="K=4"):
+        net(_obs(), member_aligned=True)
+    with pytest.raises(ValueError, match="last dim 27"):
+        net(torch.zeros(5, 26))
+
+
+def test_mode_is_explicit_not_shape_guessed(net):
+    # [K, M, 27] in acting mode is a batch of K*M states, every member on every state.
+    x = _obs(4, 5)
+    assert net(x).shape == (4, 5, 4, A)
+    assert net(x, member_aligned=True).shape == (4, 5, A)
+
+
+def test_member_aligned_row_k_equals_member_k_acting(net):
+    x_KMO = _obs(4, 9)
+    q_aligned = net(x_KMO, member_aligned=True)
+    for k in range(4):
+        torch.testing.assert_close(q_aligned[k], net(x_KMO[k])[:, k], rtol=0, atol=1e-6)
+    # ... and not the output of another member (the check has power)
+    assert not torch.allclose(q_aligned[0], net(x_KMO[0])[:, 1])
+
+
+def test_members_differ_and_init_like_linear():
+    torch.manual_seed(1)
+    layer = EnsembleLinear(5, 80, 64)
+    bound = 1 / 80**0.5
+    assert layer.weight.shape == (5, 80, 64) and layer.bias.shape == (5, 1, 64)
+    assert layer.weight.abs().max() <= bound and layer.bias.abs().max() <= bound
+    assert layer.weight.abs().max() > 0.9 * bound  # uniform over the whole range
+    assert not torch.equal(layer.weight[0], layer.weight[1])
+    # matches per-member nn.Linear semantics: x @ W_k + b_k
+    x = torch.randn(5, 3, 80)
+    ref = torch.stack([x[k] @ layer.weight[k] + layer.bias[k] for k in range(5)])
+    torch.testing.assert_close(layer(x), ref)
+
+
+def test_prior_frozen_buffers_not_parameters_and_unchanged_by_training(net):
+    prior_before = {n: b.clone() for n, b in net.prior.named_buffers()}
+    f_before = {n: p.detach().clone() for n, p in net.f.named_parameters()}
+    param_ids = {id(p) for p in net.parameters()}
+    assert len(prior_before) == 10
+    for b in net.prior.buffers():
+        assert id(b) not in param_ids and not b.requires_grad
+    assert all(n.startswith("f.") for n, _ in net.named_parameters())
+    assert all(f"prior.{n}" in net.state_dict() for n in prior_before)  # checkpoints carry the prior
+
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    for i in range(50):
+        q_aligned = net(_obs(4, 8, seed=i), member_aligned=True)
+        q_act = net(_obs(8, seed=100 + i))
+        loss = (q_aligned - 1.0).pow(2).mean() + q_act.pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    for n, b in net.prior.named_buffers():
+        assert torch.equal(b, prior_before[n]), n
+    assert all(not torch.equal(p, f_before[n]) for n, p in net.f.named_parameters())
+
+
+def _member_grads(net, x_KMO, k):
+    net.zero_grad()
+    net(x_KMO, member_aligned=True).pow(2).sum().backward()
+    return [p.grad[k].clone() for p in net.parameters()]
+
+
+def test_member_gradient_depends_only_on_its_row(net):
+    x = _obs(4, 6)
+    grads_k = _member_grads(net, x, k=1)
+    grads_j = _member_grads(net, x, k=2)
+    x_perturbed = x.clone()
+    x_perturbed[2] = _obs(6, seed=99)  # row j=2 changed
+    for g, g_new in zip(grads_k, _member_grads(net, x_perturbed, k=1)):
+        assert torch.equal(g, g_new)
+    assert any(not torch.equal(g, g_new) for g, g_new in zip(grads_j, _member_grads(net, x_perturbed, k=2)))
+
+
+def test_every_trainable_parameter_gets_a_gradient(net):
+    net(_obs(4, 6), member_aligned=True).sum().backward()
+    for n, p in net.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, n
+
+
+def test_acting_output_of_member_k_depends_only_on_member_k_weights(net):
+    x = _obs(5)
+    q_before = net(x)
+    with torch.no_grad():
+        for p in net.parameters():
+            p[2].add_(0.5)
+    q_after = net(x)
+    for k in (0, 1, 3):
+        assert torch.equal(q_before[:, k], q_after[:, k])
+    assert not torch.allclose(q_before[:, 2], q_after[:, 2])
+
+
+def test_prior_scale_zero_is_f_alone_and_prior_scales_linearly():
+    torch.manual_seed(0)
+    net1 = EnsembleQNetwork(num_members=3, prior_scale=1.0)
+    net2 = copy.deepcopy(net1)
+    net2.prior_scale = 2.0
+    net0 = EnsembleQNetwork(num_members=3, prior_scale=0.0)
+    assert net0.prior is None and len(list(net0.buffers())) == 0
+    net0.load_state_dict({k: v for k, v in net1.state_dict().items() if k.startswith("f.")})
+    x = _obs(4, 5)
+    q0, q1, q2 = net0(x), net1(x), net2(x)
+    torch.testing.assert_close(q0, net1.f(x.reshape(1, -1, OBS).expand(3, -1, -1)).transpose(0, 1).reshape(4, 5, 3, A))
+    assert not torch.allclose(q0, q1)  # the prior contributes when beta > 0
+    torch.testing.assert_close(q2 - q1, q1 - q0, rtol=0, atol=1e-5)  # Q = f + beta * p
+
+
+def test_k1_beta0_is_a_plain_q_network():
+    net = EnsembleQNetwork(num_members=1, prior_scale=0.0)
+    assert net(_obs(3)).shape == (3, 1, A)
+    assert sum(p.numel() for p in net.parameters()) == 6455  # 224 + 528 + 64 + 5184 + 455
+
+
+def test_parameter_count_shared_slot_weights():
+    # slot 6->32->16 (shared over 4 slots), ego 3->16, joint 80->64, dueling head 64->1+6
+    per_member = (6 * 32 + 32) + (32 * 16 + 16) + (3 * 16 + 16) + (80 * 64 + 64) + (64 * 7 + 7)
+    net = EnsembleQNetwork(num_members=10)
+    assert sum(p.numel() for p in net.parameters()) == 10 * per_member
+    assert sum(b.numel() for b in net.buffers()) == 10 * per_member
+
+
+def test_slots_are_shared_and_order_preserved(net):
+    x = _obs(8)
+    swapped = x.clone()
+    swapped[:, 3:9], swapped[:, 9:15] = x[:, 9:15], x[:, 3:9]
+    # concatenation (not pooling): swapping two vehicle slots changes the Q-values
+    assert not torch.allclose(net(x), net(swapped))
+    # shared per-slot layers: a slot's embedding does not depend on its position
+    s1 = net.f.slot_layers[0](x[:, 3:9].unsqueeze(0).expand(4, -1, -1))
+    s2 = net.f.slot_layers[0](swapped[:, 9:15].unsqueeze(0).expand(4, -1, -1))
+    assert torch.equal(s1, s2)
+
+
+def test_dueling_mean_advantage_invariance(net):
+    x = _obs(6)
+    q = net(x)
+    with torch.no_grad():
+        net.f.head.bias[1, 0, 1:] += torch.arange(6.0)  # advantage columns of member 1: A + c_a
+    q_adv = net(x)
+    # Q = V + A - mean_a A: adding c_a to A shifts Q_a by c_a - mean(c)
+    torch.testing.assert_close(q_adv[:, 1] - q[:, 1], (torch.arange(6.0) - 2.5).expand(6, -1))
+    with torch.no_grad():
+        net.f.head.bias[1, 0, 1:] += 3.0  # a constant advantage shift changes nothing
+    torch.testing.assert_close(net(x), q_adv)
+    with torch.no_grad():
+        net.f.head.bias[1, 0, 0] += 3.0  # a V shift moves every action
+    torch.testing.assert_close(net(x)[:, 1] - q_adv[:, 1], torch.full((6, 6), 3.0))
+
+
+def test_dueling_mean_over_actions_equals_value():
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=2, prior_scale=0.0)
+    x = _obs(2, 4)
+    captured = {}
+    net.f.head.register_forward_hook(lambda m, i, o: captured.__setitem__("out", o))
+    q = net(x, member_aligned=True)
+    torch.testing.assert_close(q.mean(-1), captured["out"][..., 0])
+
+
+def test_non_dueling_head():
+    net = EnsembleQNetwork(num_members=2, dueling=False)
+    assert net.f.head.out_features == A
+    x = _obs(3)
+    q = net(x)
+    with torch.no_grad():
+        net.f.head.bias[0, 0, 2] += 1.0
+    delta = net(x)[:, 0] - q[:, 0]
+    torch.testing.assert_close(delta, torch.nn.functional.one_hot(torch.tensor(2), A).float().expand(3, -1))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(num_members=0), "num_members.*0"),
+        (dict(num_members=2.5), "num_members.*2.5"),
+        (dict(prior_scale=-0.5), "prior_scale.*-0.5"),
+        (dict(prior_scale=float("nan")), "prior_scale.*nan"),
+        (dict(n_actions=0), "n_actions.*0"),
+        (dict(slot_hidden=(32, 0)), r"slot_hidden\[1\].*0"),
+        (dict(slot_hidden=()), "slot_hidden"),
+        (dict(ego_hidden=-1), "ego_hidden.*-1"),
+        (dict(joint_hidden=0), "joint_hidden.*0"),
+        (dict(slot_dim=0), "slot_dim.*0"),
+    ],
+)
+def test_constructor_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        EnsembleQNetwork(**kwargs)
+
+
+def test_value_modules_share_parameters_and_keys(net):
+    act = make_ensemble_value_module(net, member_aligned=False)
+    train = make_ensemble_value_module(net, member_aligned=True, observation_key="obs", action_value_key="q")
+    assert act.in_keys == ["observation"] and act.out_keys == ["action_value"]
+    assert train.in_keys == ["obs"] and train.out_keys == ["q"]
+    assert [id(p) for p in act.parameters()] == [id(p) for p in train.parameters()] == [id(p) for p in net.parameters()]
+    x = _obs(4, 3)
+    out_act = act(TensorDict(observation=x[1], batch_size=[3]))
+    out_train = train(TensorDict(obs=x, batch_size=[4, 3]))
+    assert out_act["action_value"].shape == (3, 4, A) and out_train["q"].shape == (4, 3, A)
+    torch.testing.assert_close(out_train["q"][1], out_act["action_value"][:, 1], rtol=0, atol=1e-6)
+    with torch.no_grad():
+        next(net.parameters()).add_(1.0)  # a change to net is seen by both
+    assert not torch.allclose(act(TensorDict(observation=x[1], batch_size=[3]))["action_value"], out_act["action_value"])
+
+
+def test_deepcopy_target_keeps_identical_prior(net):
+    target = copy.deepcopy(net)
+    for (n, b), (_, bt) in zip(net.named_buffers(), target.named_buffers()):
+        assert torch.equal(b, bt), n
+    torch.testing.assert_close(target(_obs(3)), net(_obs(3)))
