@@ -56,7 +56,9 @@ class _KeyedModule(TensorDictModuleBase):
         valid = set(self._in_key_names) | set(self._out_key_names)
         for name, key in kwargs.items():
             if name not in valid:
-                raise ValueError(f"{type(self).__name__}.set_keys: unknown key name {name!r}; valid: {sorted(valid)}")
+                raise ValueError(
+                    f"{type(self).__name__}.set_keys: unknown key name {name!r}; valid: {sorted(valid)}"
+                )
             setattr(self, name, key)
         self._update_in_out_keys()
         return self
@@ -123,7 +125,8 @@ class ThompsonQValueModule(_KeyedModule):
         K, A = q_BKA.shape[-2:]
         if idx_B.shape != q_BKA.shape[:-2]:
             raise ValueError(
-                f"{self.ensemble_index_key!r} has shape {tuple(idx_B.shape)}, expected {tuple(q_BKA.shape[:-2])}"
+                f"{self.ensemble_index_key!r} has shape {tuple(idx_B.shape)}, "
+                f"expected {tuple(q_BKA.shape[:-2])}"
             )
         if idx_B.numel() and (idx_B.min() < 0 or idx_B.max() >= K):
             raise ValueError(f"{self.ensemble_index_key!r} must be in [0, {K - 1}], got {idx_B}")
@@ -156,7 +159,8 @@ class ConfidenceGatedQValueModule(_KeyedModule):
         * ``cv_key`` ``[*B, A]`` float (``"cv"``),
         * ``fallback_used_key`` ``[*B]`` bool (``"fallback_used"``),
         * ``action_cv_key`` ``[*B]`` float (``"action_cv"``): c_v of the *recommended* action, i.e. the
-          mean-greedy available action before gating (the paper's "c_v of the chosen action", Fig. 6).
+          mean-greedy available action before gating (the paper's "c_v of the chosen action", Fig. 6);
+          meaningless (c_v of action 0) in a row with no available action at all.
 
     Args (keyword-only): ``cv_safe`` (> 0, paper: 0.2), ``fallback_action`` (6), ``eps`` (> 0) and the
     key names above (``None`` for ``cv_key``/``action_cv_key``/``fallback_used_key`` skips writing it).

@@ -107,7 +107,8 @@ class SampleEnsembleMember(Transform):
         return Categorical(self.num_members, shape=shape, dtype=torch.int64, device=device)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        observation_spec[self.ensemble_index_key] = self._spec(observation_spec.shape, observation_spec.device)
+        spec = self._spec(observation_spec.shape, observation_spec.device)
+        observation_spec[self.ensemble_index_key] = spec
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:

@@ -141,8 +141,7 @@ def test_gate_never_picks_masked_or_uncertain_action():
     out = ConfidenceGatedQValueModule(cv_safe=float("inf"))(_td((500,), action_value=q, action_mask=mask))
     assert mask.gather(-1, out["action"].unsqueeze(-1)).all()
     # a certain action with low mean beats an uncertain one with high mean
-    q = torch.tensor([[10.0, 1.0], [30.0, 1.0]]).T.reshape(2, 2)  # members x actions
-    q = torch.stack([torch.tensor([10.0, 30.0]), torch.tensor([1.0, 1.0])], dim=-1)
+    q = torch.stack([torch.tensor([10.0, 30.0]), torch.tensor([1.0, 1.0])], dim=-1)  # [members, actions]
     q = torch.cat([q, torch.zeros(2, A - 2)], dim=-1)
     mask = torch.tensor([True, True, False, False, False, False])
     out = ConfidenceGatedQValueModule(cv_safe=0.2)(_td((), action_value=q, action_mask=mask))
@@ -165,6 +164,15 @@ def test_gate_near_zero_mean_is_finite_and_uncertain():
     mask[2] = True  # the certain all-zero action now qualifies
     out = ConfidenceGatedQValueModule(cv_safe=0.2)(_td((), action_value=q, action_mask=mask))
     assert out["action"].item() == 2 and not out["fallback_used"]
+
+
+def test_gate_threshold_is_strict():
+    q = torch.zeros(2, A)
+    q[:, 0] = torch.tensor([1.0, 3.0])  # mean 2, population std 1: c_v = 0.5 exactly
+    mask = torch.nn.functional.one_hot(torch.tensor(0), A).bool()
+    td = _td((), action_value=q, action_mask=mask)
+    assert ConfidenceGatedQValueModule(cv_safe=0.5)(td.clone())["action"].item() == FALLBACK_ACTION
+    assert ConfidenceGatedQValueModule(cv_safe=0.5000001)(td.clone())["action"].item() == 0
 
 
 def test_gate_single_member_has_zero_cv():

@@ -54,6 +54,21 @@ def test_partial_reset_keeps_other_rows(make_env):
     assert 0.85 < changed < 0.95  # new draw: differs with probability 1 - 1/K
 
 
+def test_partial_reset_in_transform_itself(make_env):
+    # EnvBase.reset also masks non-reset rows afterwards; the transform must be right on its own
+    # (TransformedEnv._reset only passes on state-spec keys, so this also checks the state spec).
+    B = 400
+    env = make_env((B,))
+    td = env.reset()
+    first = td["ensemble_index"].clone()
+    reset = torch.zeros(B, 1, dtype=torch.bool)
+    reset[:100] = True
+    td.set("_reset", reset)
+    out = env._reset(td)["ensemble_index"]
+    assert torch.equal(out[100:], first[100:])
+    assert (out[:100] != first[:100]).float().mean() > 0.8
+
+
 def test_carried_through_steps_and_resampled_at_auto_reset(make_env):
     env = make_env((6,), horizons=torch.tensor([2, 3, 4, 5, 7, 50]))
     td = env.rollout(40, break_when_any_done=False)  # [6, 40]
