@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -168,22 +168,25 @@ class BootstrapSampler(Sampler):
             raise ValueError(
                 f"stored {self.mask_key!r} has {mask.shape[-1]} members but the sampler has num_members={K}"
             )
-        mask_flat = mask.reshape(-1)  # [capacity * K]; slot i, member k at i*K + k
-        g = self._rng
+        mask_flat = mask.view(-1)  # [capacity * K]; slot i, member k at i*K + k
         C = self.candidates_per_member(M)
-        member = torch.arange(K).unsqueeze(1)  # [K, 1]
-
         # Round 1, all members at once: C candidates per member, hits first (stable sort), keep M.
-        cand = torch.randint(n, (K, C), generator=g)
-        hit = mask_flat[cand * K + member]
+        cand = torch.randint(n, (K, C), generator=self._rng)
+        hit = mask_flat[cand * K + self._member_offsets(K)]
         num_hits = hit.sum(1)
-        order = torch.sort((~hit).to(torch.uint8), dim=1, stable=True).indices[:, :M]
         self.last_num_candidates, self.last_num_rounds, self.last_used_fallback = K * C, 1, False
-        if bool((num_hits >= M).all()):
+        if int(num_hits.min()) >= M:
+            order = torch.sort(hit.logical_not().view(torch.uint8), dim=1, stable=True).indices[:, :M]
             return cand.gather(1, order), {}
-        return self._complete_rows(mask, mask_flat, n, M, C, cand, hit, num_hits), {}
+        return self._complete_rows(mask, mask_flat, n, M, C, cand, hit), {}
 
-    def _complete_rows(self, mask, mask_flat, n, M, C, cand, hit, num_hits) -> torch.Tensor:
+    def _member_offsets(self, K: int) -> torch.Tensor:
+        offsets = self.__dict__.get("_offsets")
+        if offsets is None or offsets.shape[0] != K:
+            offsets = self.__dict__["_offsets"] = torch.arange(K).unsqueeze(1)
+        return offsets
+
+    def _complete_rows(self, mask, mask_flat, n, M, C, cand, hit) -> torch.Tensor:
         # Slow path (rare): rows with fewer than M hits keep their hits, in order, then get more rounds.
         K, g = self.num_members, self._rng
         index = torch.zeros(K, M, dtype=torch.long)
@@ -271,6 +274,9 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             paper Sect. III-G. Default True.
         truncated_key, terminated_key (NestedKey): where those flags are read.
             Defaults ``("next", "truncated")``, ``("next", "terminated")``.
+        sample_keys (list of NestedKey, optional): keys :meth:`sample` returns (plus ``index``);
+            ``None`` (default) returns every stored key. Everything is stored either way; restricting
+            the sample to what the loss reads (``loss.in_keys``) saves memory traffic per update.
         storage (Storage, optional): replaces the default ``LazyTensorStorage(capacity)`` (must be a
             TensorDict tensor storage, e.g. ``LazyMemmapStorage``).
         **kwargs: forwarded to :class:`~torchrl.data.TensorDictReplayBuffer` (e.g. ``transform``).
@@ -299,6 +305,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         drop_truncated: bool = True,
         truncated_key: NestedKey = ("next", "truncated"),
         terminated_key: NestedKey = ("next", "terminated"),
+        sample_keys: Sequence[NestedKey] | None = None,
         storage: Storage | None = None,
         **kwargs,
     ) -> None:
@@ -321,6 +328,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         self.drop_truncated = bool(drop_truncated)
         self.truncated_key = truncated_key
         self.terminated_key = terminated_key
+        self.sample_keys = None if sample_keys is None else list(dict.fromkeys(sample_keys))
         sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed)
         super().__init__(
             storage=storage if storage is not None else LazyTensorStorage(capacity),
@@ -329,6 +337,37 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             generator=_new_generator(sample_seed),
             **kwargs,
         )
+
+    def _sample(self, batch_size: int) -> tuple[TensorDictBase, dict]:
+        # Lean path: one index_select per stored leaf on the flat [K*M] index, viewed as [K, M].
+        # TorchRL's generic path (advanced indexing of the whole TensorDict with a 2-D index, collate,
+        # ...) costs several times more; it is kept for the features the lean path does not handle.
+        transform = self._transform
+        if (
+            self._sample_unit is not None
+            or self._pin_memory
+            or (transform is not None and len(transform))
+            or self._writer.tracks_generations
+            or not isinstance(getattr(self._storage, "_storage", None), TensorDictBase)
+        ):
+            data, info = super()._sample(batch_size)
+            if self.sample_keys is not None:
+                data = data.select(*self.sample_keys, "index", strict=False)
+            return data, info
+        with self._replay_lock, self._write_lock:
+            index, info = self._sampler.sample(self._storage, batch_size)
+            info["index"] = index
+            K, M = index.shape
+            flat = index.reshape(-1)
+            stored = self._storage._storage
+            if self.sample_keys is not None:
+                stored = stored.select(*self.sample_keys, strict=False)
+            data = stored._fast_apply(
+                lambda x: x.index_select(0, flat).view(K, M, *x.shape[1:]),
+                batch_size=[K, M],
+                propagate_lock=False,
+            )
+        return data, info
 
     def _drop_timeouts(self, data: TensorDictBase) -> TensorDictBase:
         """Remove ``truncated & ~terminated`` rows, vectorised (one boolean index over the batch)."""

@@ -1,0 +1,319 @@
+"""BootstrapReplayBuffer / BootstrapSampler: masks, member-aligned sampling, timeouts, persistence."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rpf_torchrl.data import BootstrapReplayBuffer, BootstrapSampler
+
+
+def transitions(n: int, *, start: int = 0, truncated=None, terminated=None) -> TensorDict:
+    """``n`` transitions whose ``observation[:, 0]`` is a unique id ``start..start+n-1``."""
+    ids = torch.arange(start, start + n, dtype=torch.float32)
+    obs = torch.zeros(n, 27)
+    obs[:, 0] = ids
+    false = torch.zeros(n, 1, dtype=torch.bool)
+    truncated = false.clone() if truncated is None else truncated
+    terminated = false.clone() if terminated is None else terminated
+    return TensorDict(
+        {
+            "observation": obs,
+            "action_mask": torch.ones(n, 6, dtype=torch.bool),
+            "action": torch.arange(n) % 6,
+            "collision": false.clone(),
+            "goal_reached": false.clone(),
+            "ensemble_index": torch.arange(n) % 3,
+            ("collector", "traj_ids"): torch.arange(start, start + n) // 7,
+            ("next", "observation"): obs + 0.5,
+            ("next", "action_mask"): torch.ones(n, 6, dtype=torch.bool),
+            ("next", "reward"): ids.unsqueeze(-1) / 10,
+            ("next", "done"): truncated | terminated,
+            ("next", "terminated"): terminated,
+            ("next", "truncated"): truncated,
+        },
+        batch_size=[n],
+    )
+
+
+def stored_ids(rb) -> torch.Tensor:
+    return rb.storage._storage["observation"][: len(rb), 0].long()
+
+
+def stored_mask(rb) -> torch.Tensor:
+    return rb.storage._storage["bootstrap_mask"][: len(rb)]
+
+
+def test_sample_is_member_aligned_and_only_from_own_subset():
+    rb = BootstrapReplayBuffer(capacity=1000, num_members=5, p_add=0.5, batch_size=16, seed=0)
+    rb.extend(transitions(300))
+    mask = stored_mask(rb)
+    for _ in range(50):
+        batch = rb.sample()
+        assert batch.batch_size == torch.Size([5, 16])
+        assert batch["index"].shape == (5, 16) and batch["index"].dtype == torch.int64
+        for k in range(5):
+            assert mask[batch["index"][k], k].all()  # row k only from m_k
+            assert batch["bootstrap_mask"][k, :, k].all()
+        # the returned data are the stored transitions at those indices
+        assert torch.equal(batch["observation"], rb.storage._storage["observation"][batch["index"]])
+
+
+def test_other_keys_pass_through_untouched_and_input_not_modified():
+    rb = BootstrapReplayBuffer(capacity=100, num_members=2, batch_size=8, seed=1)
+    data = transitions(40)
+    keys_before = set(data.keys(True, True))
+    rb.extend(data)
+    assert set(data.keys(True, True)) == keys_before  # no "bootstrap_mask"/"index" added to the caller's td
+    batch = rb.sample()
+    ids = batch["observation"][..., 0].long()
+    for key in ["ensemble_index", ("collector", "traj_ids"), "collision", ("next", "reward"), "action"]:
+        assert torch.equal(batch[key], data[key][ids]), key
+
+
+def test_sample_keys_restricts_the_returned_keys():
+    keys = ["observation", "action", ("next", "observation"), ("next", "reward")]
+    rb = BootstrapReplayBuffer(capacity=100, num_members=2, batch_size=4, seed=1, sample_keys=keys)
+    rb.extend(transitions(40))
+    batch = rb.sample()
+    assert set(batch.keys(True, True)) == {"observation", "action", ("next", "observation"), ("next", "reward"), "index"}
+    assert batch["observation"].shape == (2, 4, 27)
+    assert torch.equal(batch["observation"], rb.storage._storage["observation"][batch["index"]])
+
+
+def _chi2_critical(df: int, alpha: float) -> float:
+    """Upper-alpha chi-square quantile, Wilson–Hilferty (relative error < 1e-3 for df >= 30)."""
+    z = torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor(1.0 - alpha)).item()
+    h = 2.0 / (9.0 * df)
+    return df * (1.0 - h + z * math.sqrt(h)) ** 3
+
+
+def test_uniform_within_each_member_subset_chi_square():
+    K, n, M = 3, 200, 64
+    rb = BootstrapReplayBuffer(capacity=n, num_members=K, p_add=0.5, batch_size=M, seed=2)
+    rb.extend(transitions(n))
+    mask = stored_mask(rb)
+    counts = torch.zeros(K, n)
+    for _ in range(400):  # 25_600 draws per member, ~256 per cell
+        idx = rb.sample()["index"]
+        for k in range(K):
+            counts[k] += torch.bincount(idx[k], minlength=n).float()
+    for k in range(K):
+        subset = mask[:, k]
+        assert counts[k][~subset].sum() == 0
+        observed = counts[k][subset]
+        expected = observed.sum() / subset.sum()
+        chi2 = ((observed - expected) ** 2 / expected).sum().item()
+        df = int(subset.sum()) - 1
+        # alpha = 1e-3 on each of the K members; the test is seeded, so it is deterministic.
+        assert chi2 < _chi2_critical(df, 1e-3), (k, chi2, df)
+        # and not suspiciously regular either (lower tail)
+        assert chi2 > df - 5 * math.sqrt(2 * df)
+
+
+@pytest.mark.parametrize("p_add", [0.5, 0.2])
+def test_mask_rate_is_p_add(p_add):
+    K, n = 10, 20_000
+    rb = BootstrapReplayBuffer(capacity=n, num_members=K, p_add=p_add, seed=3)
+    rb.extend(transitions(n))
+    mask = stored_mask(rb).float()
+    sd_all = math.sqrt(p_add * (1 - p_add) / (n * K))
+    assert abs(mask.mean().item() - p_add) < 5 * sd_all
+    sd_member = math.sqrt(p_add * (1 - p_add) / n)
+    assert ((mask.mean(0) - p_add).abs() < 5 * sd_member).all()
+    # members are drawn independently: the correlation between two members' masks is ~0
+    corr = torch.corrcoef(mask.T)[0, 1].item()
+    assert abs(corr) < 5 / math.sqrt(n)
+
+
+@pytest.mark.parametrize("K", [1, 10])
+def test_p_add_one_gives_all_true(K):
+    rb = BootstrapReplayBuffer(capacity=500, num_members=K, p_add=1.0, batch_size=32, seed=4)
+    rb.extend(transitions(500))
+    assert stored_mask(rb).all()
+    batch = rb.sample()
+    assert batch.batch_size == torch.Size([K, 32])
+    assert rb.sampler.last_num_candidates == K * 32  # p_add = 1: no rejection at all
+
+
+def test_truncated_last_transitions_dropped_terminated_kept():
+    n = 10
+    truncated = torch.zeros(n, 1, dtype=torch.bool)
+    terminated = torch.zeros(n, 1, dtype=torch.bool)
+    truncated[3] = True  # timeout: dropped
+    terminated[6] = True  # terminal: kept
+    truncated[8] = terminated[8] = True  # both: a real terminal, kept
+    rb = BootstrapReplayBuffer(capacity=100, num_members=2, seed=5)
+    index = rb.extend(transitions(n, truncated=truncated, terminated=terminated))
+    assert index.shape == (n - 1,)
+    assert sorted(stored_ids(rb).tolist()) == [i for i in range(n) if i != 3]
+    assert len(rb) == n - 1
+
+    keep_all = BootstrapReplayBuffer(capacity=100, num_members=2, seed=5, drop_truncated=False)
+    keep_all.extend(transitions(n, truncated=truncated, terminated=terminated))
+    assert len(keep_all) == n
+
+
+def test_extend_flattens_a_collector_batch_and_drops_per_env_timeouts():
+    B, T = 3, 4
+    truncated = torch.zeros(B * T, 1, dtype=torch.bool)
+    truncated[[3, 7]] = True  # last step of env 0 and env 1 timed out
+    data = transitions(B * T, truncated=truncated).reshape(B, T)
+    rb = BootstrapReplayBuffer(capacity=100, num_members=2, seed=6)
+    rb.extend(data)
+    assert sorted(stored_ids(rb).tolist()) == [i for i in range(B * T) if i not in (3, 7)]
+    assert rb.add(transitions(1, start=100)[0]) >= 0
+    assert rb.add(transitions(1, start=101, truncated=torch.ones(1, 1, dtype=torch.bool))[0]) == -1
+    assert len(rb) == B * T - 2 + 1
+
+
+def test_extend_only_timeouts_stores_nothing():
+    rb = BootstrapReplayBuffer(capacity=10, num_members=2, seed=6)
+    index = rb.extend(transitions(2, truncated=torch.ones(2, 1, dtype=torch.bool)))
+    assert index.numel() == 0 and len(rb) == 0
+
+
+def test_seeded_reproducible_and_global_rng_untouched():
+    def run(seed):
+        rb = BootstrapReplayBuffer(capacity=1000, num_members=4, batch_size=8, seed=seed)
+        rb.extend(transitions(200))
+        rb.extend(transitions(50, start=200))
+        return stored_mask(rb).clone(), torch.stack([rb.sample()["index"] for _ in range(5)])
+
+    state = torch.get_rng_state()
+    m1, s1 = run(7)
+    assert torch.equal(torch.get_rng_state(), state)  # neither masks nor sampling use the global RNG
+    m2, s2 = run(7)
+    m3, s3 = run(8)
+    assert torch.equal(m1, m2) and torch.equal(s1, s2)
+    assert not torch.equal(m1, m3) and not torch.equal(s1, s3)
+
+
+@pytest.mark.parametrize("mode", ["dumps", "state_dict"])
+def test_save_restore_continues_identically(tmp_path, mode):
+    def make(seed):
+        return BootstrapReplayBuffer(capacity=300, num_members=3, batch_size=8, seed=seed)
+
+    rb = make(9)
+    rb.extend(transitions(200))
+    for _ in range(3):
+        rb.sample()
+    restored = make(1234)  # a different seed: everything must come from the saved state
+    if mode == "dumps":
+        rb.dumps(tmp_path / "rb")
+        restored.loads(tmp_path / "rb")
+    else:
+        restored.load_state_dict(rb.state_dict())
+    assert len(restored) == len(rb)
+    assert torch.equal(stored_mask(restored), stored_mask(rb))
+    for step in range(4):
+        a, b = rb.sample(), restored.sample()
+        assert torch.equal(a["index"], b["index"])
+        assert (a == b).all()
+        # new data: same masks drawn, same write positions (the circular writer wraps at 300)
+        ia = rb.extend(transitions(60, start=1000 + 60 * step))
+        ib = restored.extend(transitions(60, start=1000 + 60 * step))
+        assert torch.equal(ia, ib)
+        assert torch.equal(stored_mask(restored), stored_mask(rb))
+        assert torch.equal(stored_ids(restored), stored_ids(rb))
+
+
+def test_circular_overwrite_keeps_masks_aligned_with_transitions():
+    cap, K = 50, 4
+    rb = BootstrapReplayBuffer(capacity=cap, num_members=K, p_add=0.5, batch_size=16, seed=10)
+    mask_of_id = {}
+    start = 0
+    for n in [30, 30, 17, 40]:  # wraps around twice
+        index = rb.extend(transitions(n, start=start))
+        masks = rb.storage._storage["bootstrap_mask"][index]
+        for i, m in zip(range(start, start + n), masks):
+            mask_of_id[i] = m.clone()
+        start += n
+    assert len(rb) == cap
+    ids = stored_ids(rb)
+    assert sorted(ids.tolist()) == list(range(start - cap, start))  # the newest `cap` transitions
+    for slot, i in enumerate(ids.tolist()):
+        assert torch.equal(stored_mask(rb)[slot], mask_of_id[i])
+    for _ in range(20):
+        batch = rb.sample()
+        batch_ids = batch["observation"][..., 0].long()
+        for k in range(K):
+            for i in batch_ids[k].tolist():
+                assert mask_of_id[i][k]  # row k only from transitions whose *own* mask has k
+
+
+def test_error_when_a_member_has_no_transitions():
+    rb = BootstrapReplayBuffer(capacity=100, num_members=3, p_add=0.5, batch_size=4, seed=11)
+    rb.extend(transitions(50))
+    rb.storage._storage["bootstrap_mask"][:, 1] = False
+    with pytest.raises(RuntimeError, match="member 1 has no transitions"):
+        rb.sample()
+    empty = BootstrapReplayBuffer(capacity=10, num_members=2, seed=0)
+    with pytest.raises(RuntimeError, match="empty"):
+        empty.sample()
+
+
+def test_rare_member_is_completed_exactly():
+    rb = BootstrapReplayBuffer(capacity=1000, num_members=2, p_add=0.5, batch_size=8, seed=12)
+    rb.extend(transitions(1000))
+    mask = rb.storage._storage["bootstrap_mask"]
+    mask[:, 0] = False
+    mask[[17, 523], 0] = True  # member 0 has only two transitions
+    batch = rb.sample()
+    assert set(batch["index"][0].tolist()) <= {17, 523}
+    assert mask[batch["index"][1], 1].all()
+
+
+def test_sampling_cost_does_not_depend_on_buffer_size():
+    # The sampler draws a fixed number of candidates, set by (M, p_add) only; it never scans the
+    # storage in the normal path (the exact O(N) fallback is only for a member with ~no data).
+    K, M = 10, 32
+    expected = K * BootstrapSampler(num_members=K, p_add=0.5).candidates_per_member(M)
+    for n in [200, 100_000]:
+        rb = BootstrapReplayBuffer(capacity=n, num_members=K, p_add=0.5, batch_size=M, seed=13)
+        rb.extend(transitions(n))
+        drawn = []
+        for _ in range(200):
+            rb.sample()
+            drawn.append(rb.sampler.last_num_candidates)
+            assert not rb.sampler.last_used_fallback
+        assert max(drawn) <= 2 * expected  # at worst a second round for a few rows
+        assert sum(d == expected for d in drawn) >= 190  # almost always one round
+
+
+def test_candidates_per_member_formula():
+    s = BootstrapSampler(num_members=1, p_add=0.5)
+    assert s.candidates_per_member(32) == math.ceil((32 + 4 * math.sqrt(16)) / 0.5) == 96
+    assert BootstrapSampler(num_members=1, p_add=1.0).candidates_per_member(32) == 32
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(num_members=0), "num_members must be an int >= 1, got 0"),
+        (dict(num_members=True), "num_members"),
+        (dict(p_add=0.0), r"p_add must be a float in \(0, 1\], got 0.0"),
+        (dict(p_add=1.5), "got 1.5"),
+        (dict(batch_size=0), "batch_size must be an int >= 1, got 0"),
+        (dict(capacity=0), "capacity must be an int >= 1, got 0"),
+        (dict(capacity=2.5), "got 2.5"),
+    ],
+)
+def test_range_checks(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        BootstrapReplayBuffer(**kwargs)
+
+
+def test_rejects_own_components():
+    with pytest.raises(TypeError, match="sampler"):
+        BootstrapReplayBuffer(capacity=10, sampler=BootstrapSampler())
+
+
+def test_sampler_state_mismatch_is_an_error():
+    a = BootstrapSampler(num_members=3, p_add=0.5)
+    b = BootstrapSampler(num_members=4, p_add=0.5)
+    with pytest.raises(ValueError, match="num_members=3"):
+        b.load_state_dict(a.state_dict())
