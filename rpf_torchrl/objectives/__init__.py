@@ -1,1 +1,10 @@
-"""objectives."""
+"""Objectives: the member-aligned ensemble Double-DQN loss (Huber δ) and its factories."""
+
+from rpf_torchrl.objectives.ensemble_dqn import (
+    EnsembleDQNLoss,
+    make_ensemble_dqn_loss,
+    make_loss_and_updater,
+    make_optimizer,
+)
+
+__all__ = ["EnsembleDQNLoss", "make_ensemble_dqn_loss", "make_loss_and_updater", "make_optimizer"]

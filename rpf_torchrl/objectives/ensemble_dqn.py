@@ -1,0 +1,366 @@
+"""Ensemble Double-DQN loss with randomized prior functions (Hoel, Tram, Sjöberg 2020, Eq. 4–5, III-G).
+
+For a member-aligned batch (row ``k`` of ``[K, M]`` drawn from member ``k``'s bootstrap memory, see
+:class:`rpf_torchrl.data.BootstrapReplayBuffer`), member ``k`` is trained on row ``k`` only:
+
+.. math::
+
+    a^*_{k,m} &= \\arg\\max_{a \\in \\mathcal{A}(s'_{k,m})} Q_k(s'_{k,m}, a; \\theta_k)
+        \\qquad \\text{(online member, available actions only)} \\\\
+    y_{k,m} &= r_{k,m} + \\gamma\\,(1 - \\text{terminated}_{k,m})\\, Q_k(s'_{k,m}, a^*_{k,m}; \\theta^-_k) \\\\
+    L &= \\sum_{k=1}^{K} \\frac{1}{M} \\sum_{m=1}^{M} \\mathrm{Huber}_\\delta\\big(Q_k(s_{k,m}, a_{k,m}; \\theta_k) - y_{k,m}\\big)
+
+where ``Q_k = f_{θ_k} + β p_{θ̂_k}`` (the frozen prior is part of the online *and* the target value,
+Eq. 5), γ = 0.99, δ = 10 (Table II) and the target network ``θ⁻`` is a hard copy refreshed by
+:class:`torchrl.objectives.HardUpdate`. Summing the per-member means gives each member exactly the
+gradient of its own loss ``L(θ_k)`` (Eq. 5): the members share no weights, so Adam on the sum is ``K``
+independent Adam updates (Adam is per-coordinate), done in one batched computation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import HardUpdate
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import ValueEstimators
+from torchrl.objectives.value import TD0Estimator
+
+__all__ = ["EnsembleDQNLoss", "make_ensemble_dqn_loss", "make_loss_and_updater", "make_optimizer"]
+
+
+class EnsembleDQNLoss(LossModule):
+    """Member-aligned ensemble Double-DQN loss (Huber δ), in the style of :class:`torchrl.objectives.DQNLoss`.
+
+    Args:
+        value_network: either the :class:`rpf_torchrl.modules.EnsembleQNetwork` (the loss then wraps
+            it with ``make_ensemble_value_module(net, member_aligned=True)``), or a member-aligned
+            :class:`~tensordict.nn.TensorDictModule` reading the observation and writing
+            ``action_value`` ``[K, M, A]`` (row ``k`` through member ``k`` only). Its parameters
+            become ``loss.value_network_params``; a detached copy of parameters **and buffers** (so
+            the frozen priors too) becomes ``loss.target_value_network_params``.
+
+    Keyword Args:
+        gamma (float): discount γ (Table II: 0.99), used by the TD(0) value estimator.
+        delta (float): Huber threshold δ (Table II: 10), ``F.huber_loss(..., delta=delta)``.
+        double_dqn (bool): Double DQN (paper III-G): the online member picks ``a*`` at ``s'``, the
+            target member evaluates it. ``False``: max of the target member over available actions.
+        delay_value (bool): keep a separate target network (refreshed by ``HardUpdate``). ``False``:
+            the target is the (detached) online network. ``double_dqn`` requires ``delay_value``.
+        use_action_mask (bool): restrict the argmax at ``s'`` to ``("next", action_mask)``
+            (default True; the key must then be present). If a row has no available action the
+            argmax runs over all actions (only expected at terminal ``s'``, which is not bootstrapped).
+
+    Keys read (defaults; remap with :meth:`set_keys`), input batch ``[K, M]``:
+        * the value network's in-keys (``observation`` ``[K, M, 27]``) and the same under ``"next"``;
+        * ``action`` ``[K, M]`` (or ``[K, M, 1]``) int64 in ``[0, A)``;
+        * ``("next", "action_mask")`` ``[K, M, A]`` bool;
+        * ``("next", "reward")`` ``[K, M, 1]``; ``("next", "done")``, ``("next", "terminated")``
+          ``[K, M, 1]`` bool (only ``terminated`` stops bootstrapping; ``truncated`` is ignored).
+
+    Keys written: none in the input. Output TensorDict (batch ``[]``):
+        * ``loss`` ``[]`` — Σ_k mean_m Huber_δ; the only entry with a graph;
+        * ``loss_per_member`` ``[K]``, ``td_error`` ``[]`` (mean ``|y − Q(s, a)|``), ``q_mean`` ``[]``
+          (mean ``Q(s, a)``), ``target_mean`` ``[]`` (mean ``y``) — detached diagnostics.
+
+    Optimiser: build it from ``loss.parameters()`` (e.g. :func:`make_optimizer`): those are the
+    trainable weights ``θ`` only — priors are buffers and target weights are excluded by
+    :class:`~torchrl.objectives.LossModule`.
+
+    Examples:
+        >>> from rpf_torchrl.modules import EnsembleQNetwork
+        >>> K, M = 3, 4
+        >>> loss_fn = EnsembleDQNLoss(EnsembleQNetwork(num_members=K), gamma=0.99, delta=10.0)
+        >>> data = TensorDict({
+        ...     "observation": torch.rand(K, M, 27) * 2 - 1,
+        ...     "action": torch.randint(6, (K, M)),
+        ...     ("next", "observation"): torch.rand(K, M, 27) * 2 - 1,
+        ...     ("next", "action_mask"): torch.ones(K, M, 6, dtype=torch.bool),
+        ...     ("next", "reward"): torch.zeros(K, M, 1),
+        ...     ("next", "done"): torch.zeros(K, M, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(K, M, 1, dtype=torch.bool),
+        ... }, batch_size=[K, M])
+        >>> out = loss_fn(data)
+        >>> out["loss"].shape, out["loss_per_member"].shape, out["loss"].requires_grad
+        (torch.Size([]), torch.Size([3]), True)
+        >>> out["loss"].backward()
+        >>> updater = HardUpdate(loss_fn, value_network_update_interval=20_000)
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (``loss.set_keys(name=key)``).
+
+        Attributes:
+            advantage, value_target, value: forwarded to the TD(0) value estimator (unused otherwise).
+            action_value: written by the value network, ``[K, M, A]``. Default ``"action_value"``.
+            action: taken action, ``[K, M]`` int64. Default ``"action"``.
+            action_mask: available actions, read under ``"next"``. Default ``"action_mask"``.
+            reward, done, terminated: read under ``"next"``. Defaults ``"reward"``, ``"done"``,
+                ``"terminated"``.
+        """
+
+        advantage: NestedKey = "advantage"
+        value_target: NestedKey = "value_target"
+        value: NestedKey = "chosen_action_value"
+        action_value: NestedKey = "action_value"
+        action: NestedKey = "action"
+        action_mask: NestedKey = "action_mask"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    out_keys = ["loss", "loss_per_member", "td_error", "q_mean", "target_mean"]
+
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        value_network: nn.Module,
+        *,
+        gamma: float = 0.99,
+        delta: float = 10.0,
+        double_dqn: bool = True,
+        delay_value: bool = True,
+        use_action_mask: bool = True,
+    ) -> None:
+        if not isinstance(value_network, TensorDictModule):
+            from rpf_torchrl.modules.ensemble import EnsembleQNetwork, make_ensemble_value_module
+
+            if not isinstance(value_network, EnsembleQNetwork):
+                raise TypeError(
+                    "value_network must be an EnsembleQNetwork or a member-aligned TensorDictModule, "
+                    f"got {type(value_network).__name__}"
+                )
+            value_network = make_ensemble_value_module(value_network, member_aligned=True)
+        gamma, delta = float(gamma), float(delta)
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
+        if not delta > 0.0:
+            raise ValueError(f"delta must be > 0, got {delta!r}")
+        if double_dqn and not delay_value:
+            raise ValueError("double_dqn=True requires delay_value=True")
+        super().__init__()
+        self.double_dqn = bool(double_dqn)
+        self.delay_value = bool(delay_value)
+        self.use_action_mask = bool(use_action_mask)
+        self.delta = delta
+        self.gamma = gamma
+        self._in_keys = None
+        self.convert_to_functional(value_network, "value_network", create_target_params=self.delay_value)
+        self.value_network_in_keys = list(value_network.in_keys)
+
+    # ------------------------------------------------------------------ keys
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                advantage=self.tensor_keys.advantage,
+                value_target=self.tensor_keys.value_target,
+                value=self.tensor_keys.value,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        self._set_in_keys()
+
+    def _set_in_keys(self) -> None:
+        keys = [
+            self.tensor_keys.action,
+            ("next", self.tensor_keys.reward),
+            ("next", self.tensor_keys.done),
+            ("next", self.tensor_keys.terminated),
+            *self.value_network.in_keys,
+            *[("next", key) for key in self.value_network.in_keys],
+        ]
+        if self.use_action_mask:
+            keys.append(("next", self.tensor_keys.action_mask))
+        self._in_keys = list(dict.fromkeys(keys))
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    # -------------------------------------------------------- value estimator
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
+        """Build the target's value estimator: TD(0) (one-step, as in the paper) with ``gamma``.
+
+        ``hyperparams`` override the defaults (``gamma=self.gamma``). Only ``ValueEstimators.TD0``
+        (or a ready :class:`~torchrl.objectives.value.ValueEstimatorBase` instance/subclass) is supported.
+        """
+        value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
+        if value_type is None:
+            self._forward_value_estimator_keys()
+            return self
+        if value_type != ValueEstimators.TD0:
+            raise NotImplementedError(f"EnsembleDQNLoss supports only ValueEstimators.TD0, got {value_type}")
+        hp.pop("value_network", None)
+        self._value_estimator = TD0Estimator(**hp, value_network=None)
+        if "gamma" in hyperparams:
+            self.gamma = float(hyperparams["gamma"])
+        self._forward_value_estimator_keys()
+        return self
+
+    # ------------------------------------------------------------------ loss
+    def _target_q(self, td: TensorDictBase) -> torch.Tensor:
+        if not self.delay_value:
+            return self.value_network(td).get(self.tensor_keys.action_value)
+        with self.target_value_network_params.to_module(self.value_network, preserve_module_state=False):
+            out = self.value_network(td)
+        return out.get(self.tensor_keys.action_value)
+
+    @staticmethod
+    def _masked_argmax(q: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        if mask is None:
+            return q.argmax(-1, keepdim=True)
+        # a row without any available action falls back to all actions (terminal s' only)
+        mask = mask | ~mask.any(-1, keepdim=True)
+        return torch.where(mask, q, torch.finfo(q.dtype).min).argmax(-1, keepdim=True)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """Loss of a member-aligned ``[K, M]`` batch; see the class docstring for keys and outputs.
+
+        Cost: two batched network calls. The online network sees ``s`` and ``s'`` in one call
+        (``[K, 2M]``; the ``s'`` half is detached and only used for Double DQN's argmax), the target
+        network sees ``s'`` under ``torch.no_grad()``. The online parameters are
+        ``value_network_params`` themselves (the same tensors as the module's), so the online call
+        needs no parameter swap; the target call swaps in ``target_value_network_params``.
+        """
+        if tensordict.ndim != 2:
+            raise ValueError(
+                f"EnsembleDQNLoss expects a member-aligned batch [K, M], got batch_size {tuple(tensordict.batch_size)}"
+            )
+        keys = self.tensor_keys
+        K, M = tensordict.batch_size
+        next_td = tensordict.get("next")
+        in_keys = self.value_network_in_keys
+        if self.double_dqn:
+            both = TensorDict(
+                {k: torch.cat([tensordict.get(k), next_td.get(k)], dim=1) for k in in_keys},
+                batch_size=[K, 2 * M],
+            )
+            q_both = self._online(both).get(keys.action_value)
+            q_KMA, q_next_online = q_both[:, :M], q_both[:, M:].detach()
+        else:
+            q_KMA = self._online(tensordict.select(*in_keys)).get(keys.action_value)
+        action = tensordict.get(keys.action)
+        if action.ndim == q_KMA.ndim:
+            action = action.squeeze(-1)
+        q_sa_KM = q_KMA.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+
+        with torch.no_grad():
+            mask = next_td.get(keys.action_mask) if self.use_action_mask else None
+            q_next_target = self._target_q(next_td.select(*in_keys))
+            a_star = self._masked_argmax(q_next_online if self.double_dqn else q_next_target, mask)
+            next_value = q_next_target.gather(-1, a_star)  # [K, M, 1]
+            # y = r + γ (1 − terminated) Q⁻(s', a*), by TorchRL's TD(0) estimator
+            target_KM = self.value_estimator.value_estimate(tensordict, next_value=next_value).squeeze(-1)
+
+        elementwise = F.huber_loss(q_sa_KM, target_KM, reduction="none", delta=self.delta)
+        loss_per_member = elementwise.mean(-1)
+        loss = loss_per_member.sum()
+        with torch.no_grad():
+            td_error = (target_KM - q_sa_KM).abs().mean()
+            q_mean = q_sa_KM.mean()
+        return TensorDict(
+            loss=loss,
+            loss_per_member=loss_per_member.detach(),
+            td_error=td_error,
+            q_mean=q_mean,
+            target_mean=target_KM.mean(),
+        )
+
+    def _online(self, td: TensorDictBase) -> TensorDictBase:
+        if self._online_params_are_module_params():
+            return self.value_network(td)
+        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+            return self.value_network(td)
+
+    def _online_params_are_module_params(self) -> bool:
+        # True when value_network_params' parameters are the module's own tensors (the normal case:
+        # convert_to_functional keeps them); cached, the cache is erased by .to()/.apply (LossModule).
+        cached = self.__dict__.get("_cache_online_is_module")
+        if cached is None:
+            own = {id(p) for p in self.value_network.parameters()}
+            params = [v for v in self.value_network_params.values(True, True) if isinstance(v, nn.Parameter)]
+            cached = bool(params) and all(id(p) in own for p in params)
+            self.__dict__["_cache_online_is_module"] = cached
+        return cached
+
+
+def make_ensemble_dqn_loss(
+    net: nn.Module,
+    *,
+    gamma: float = 0.99,
+    delta: float = 10.0,
+    double_dqn: bool = True,
+    delay_value: bool = True,
+    use_action_mask: bool = True,
+) -> EnsembleDQNLoss:
+    """Factory with the paper's defaults (Table II); see :class:`EnsembleDQNLoss`."""
+    return EnsembleDQNLoss(
+        net,
+        gamma=gamma,
+        delta=delta,
+        double_dqn=double_dqn,
+        delay_value=delay_value,
+        use_action_mask=use_action_mask,
+    )
+
+
+def _fused_adam_supported() -> bool:
+    try:
+        p = nn.Parameter(torch.zeros(1))
+        p.grad = torch.zeros(1)
+        torch.optim.Adam([p], lr=1e-3, fused=True).step()
+        return True
+    except (RuntimeError, TypeError):
+        return False
+
+
+def make_optimizer(loss: LossModule, *, lr: float = 5e-4, fused: bool | None = None) -> torch.optim.Adam:
+    """Adam (Table II: η = 5e-4) over ``loss.parameters()`` — trainable weights only, never priors/targets.
+
+    ``fused=None`` uses the fused kernel when this torch build supports it on the parameters' device.
+    """
+    params = list(loss.parameters())
+    if fused is None:
+        fused = _fused_adam_supported()
+    return torch.optim.Adam(params, lr=lr, fused=bool(fused))
+
+
+def make_loss_and_updater(
+    net: nn.Module,
+    *,
+    gamma: float = 0.99,
+    delta: float = 10.0,
+    double_dqn: bool = True,
+    target_update_interval: int = 20_000,
+    lr: float = 5e-4,
+    use_action_mask: bool = True,
+) -> tuple[EnsembleDQNLoss, HardUpdate, torch.optim.Adam]:
+    """Loss, target updater and optimiser with the paper's defaults (Table II).
+
+    Call ``updater.step()`` once per gradient update. Note TorchRL's ``HardUpdate`` copies on the
+    call where its counter equals ``value_network_update_interval`` and then resets it, i.e. every
+    ``interval + 1`` calls; this factory passes ``target_update_interval - 1`` so the copy happens
+    every ``target_update_interval`` updates exactly.
+    """
+    if isinstance(target_update_interval, bool) or not isinstance(target_update_interval, int) or target_update_interval < 1:
+        raise ValueError(f"target_update_interval must be an int >= 1, got {target_update_interval!r}")
+    loss = make_ensemble_dqn_loss(net, gamma=gamma, delta=delta, double_dqn=double_dqn, use_action_mask=use_action_mask)
+    updater = HardUpdate(loss, value_network_update_interval=target_update_interval - 1)
+    return loss, updater, make_optimizer(loss, lr=lr)
