@@ -1,26 +1,42 @@
 """Pure-tensor, batched dynamics of the intersection simulator.
 
 Everything here is a function of tensors only (no Python branch on tensor values, no
-``.item()``), written so that it runs eagerly, under TorchScript (``torch.jit.script``) and
-under ``torch.compile``. :class:`~rpf_torchrl.envs.IntersectionEnv` owns the state and
-calls :func:`decision_step` once per decision.
+``.item()``), written so that it runs eagerly, under TorchScript (``torch.jit.script``, the
+default: it removes most of the per-op Python overhead that dominates at small batch sizes)
+and under ``torch.compile``. :class:`~rpf_torchrl.envs.IntersectionEnv` owns the state and
+calls :func:`sample_episodes` at reset and :func:`decision_step` once per decision.
 
 State layout: ``[B, V]`` tensors with ``V = 1 + 4`` columns: column 0 is the ego, columns
 1..4 are the vehicle slots 1..4. Positions are *distances to go*, decreasing with time:
 
-* ego (column 0): ``pos = -x_e`` (distance of the ego centre to x = 0, the centre of the
-  intersection); the ego's distance to the crossing point of slot j is ``xl_j + pos_0`` where
-  ``xl_j`` is the x coordinate of slot j's lane;
+* ego (column 0): ``pos = -x_e`` (minus the x of the ego centre; x = 0 is the centre of the
+  intersection), so the ego's distance to the crossing point of slot j is ``xl_j + pos_0``
+  where ``xl_j`` is the x of slot j's lane centre;
 * others (columns 1..4): ``pos = p^c_o``, the distance of the vehicle centre to its crossing
   point with the ego lane (negative once past it). The crossing road is a ring of length
-  ``ring`` for car following: a vehicle below ``-road_after`` re-enters at ``+road_before``.
+  ``road_before + road_after`` for car following; a vehicle below ``-road_after`` re-enters at
+  the start (checked once per decision; until then it just drives on beyond the road end).
 
-Each row (ego or other) follows the Intelligent Driver Model (Treiber 2000) towards the
-nearer of two obstacles: a *moving leader* (column ``lead``; for the ego the followed car j
-projected onto the ego lane, for the others the vehicle ahead on the same lane) and a
-*standing obstacle* at position ``sp0`` (for the ego: the start of the intersection under
-'give way' and the fallback; for stopping vehicles: their stop line until they have waited
-``stop_duration``).
+Every row (ego or other) follows the Intelligent Driver Model (Treiber et al. 2000),
+``a = a_max [1 - (v/v0)^δ - (s*/s)²]``, ``s* = s0 + max(0, vT + vΔv/(2√(ab)))``, towards the
+nearer of two obstacles:
+
+* a *moving leader* (column ``lead``): for the others the vehicle ahead on the same lane
+  (cyclic order on the ring, fixed per episode); for the ego under 'follow car j' car j
+  projected onto the ego lane, gap ``p^{c,j}_e - p^{c,j}_o - L``, or ``T_b v_e`` (time gap 0.5 s)
+  when car j is farther from its crossing than the ego is;
+* a *standing obstacle* at position ``sp0``: for the ego under 'give way' and the fallback the
+  start of the intersection (front bumper at the near edge of the first crossing lane); for
+  stopping vehicles their stop line (front bumper at the ego lane's edge) until they have
+  stood there ``stop_duration`` s. An obstacle already passed is ignored (an ego that has
+  entered the intersection drives on: give way then behaves like take way).
+
+Per-decision parameters ``prm`` (``[B, 7, V]``; the ego column is taken from a per-episode
+table indexed by the action): 0 ``thr`` (raw leader distance below which the leader counts as
+"behind"), 1 ``alt_c`` (constant of the distance used then), 2 ``cpen`` (added to the leader
+distance to get the gap; +inf when there is no leader), 3 ``sp0``, 4 ``lo`` / 5 ``hi``
+(acceleration bounds), 6 ``jl`` (largest acceleration change per step = j_max·Δτ; +inf
+without jerk limit).
 """
 
 from __future__ import annotations
@@ -30,161 +46,12 @@ from typing import List, Tuple
 import torch
 from torch import Tensor
 
-__all__ = ["decision_step", "build_observation"]
+__all__ = ["decision_step", "build_observation", "sample_episodes", "N_PARAMS", "FAR"]
 
-_INF = float("inf")
-
-
-def decision_step(
-    pos: Tensor,
-    vel: Tensor,
-    acc: Tensor,
-    wait: Tensor,
-    action: Tensor,
-    legal: Tensor,
-    live: Tensor,
-    lead_ep: Tensor,
-    cpen_ep: Tensor,
-    sp0_ep: Tensor,
-    inv_v0: Tensor,
-    wait_dt: Tensor,
-    xl: Tensor,
-    sp_give: Tensor,
-    goal_pos: Tensor,
-    col_m: Tensor,
-    col_c: Tensor,
-    col_tb: Tensor,
-    col_t: Tensor,
-    col_lo: Tensor,
-    col_wrap: Tensor,
-    act_lo: Tensor,
-    act_hi: Tensor,
-    act_jl: Tensor,
-    act_cpen: Tensor,
-    act_give: Tensor,
-    n_sub: int,
-    dt: float,
-    ring: float,
-    s0: float,
-    amax: float,
-    k_dv: float,
-    delta: float,
-    stop_duration: float,
-    near_stop: float,
-    r_coll: float,
-    pen_coef: float,
-) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Simulate one decision (``n_sub`` simulation steps) for every row.
-
-    Args (``B`` rows, ``V = 5`` columns, ``N = 4`` slots, ``A = 7`` actions):
-        pos, vel, acc, wait: ``[B, V]`` state (``wait``: time spent standing at the stop line).
-        action: ``[B]`` int64, the decision of each row (0..6).
-        legal: ``[B, A]`` bool, legal actions of each row.
-        live: ``[B, 1]`` bool, rows that were not done before this step (others are frozen).
-        lead_ep, cpen_ep, sp0_ep, inv_v0, wait_dt: ``[B, V]`` per-episode per-vehicle constants
-            (leader column; gap offset −L or +inf for "no leader"; standing obstacle position or
-            −inf; 1/desired speed; dt for stopping vehicles, 0 otherwise). Column 0 is overwritten
-            from the action.
-        xl: ``[B, N]`` x of each slot's crossing point (+inf for an empty slot).
-        sp_give: ``[B, 1]`` ego standing-obstacle position for 'give way' (start of the intersection).
-        goal_pos: ``[B, 1]`` ego ``pos`` at which the goal is reached.
-        col_*: ``[V]`` per-column constants (raw-distance factor, wrap constant, behind time gap,
-            IDM time gap, lower acceleration bound, wrap threshold).
-        act_*: ``[A]`` per-action constants of the ego (acceleration bounds, jerk step bound,
-            gap offset, whether a standing obstacle at the intersection start is used).
-
-    Returns:
-        ``(pos, vel, acc, wait, reward [B,1], collision [B,1], goal [B,1], n_steps [B,1],
-        violation [B])`` where ``n_steps`` is the number of simulation steps actually taken by
-        each row (fewer than ``n_sub`` when it terminated) and ``violation`` flags live rows whose
-        action is out of range or masked.
-    """
-    B = pos.shape[0]
-    _INF = float("inf")
-    a_c = action.clamp(0, 6)
-    ok = legal.gather(1, a_c.unsqueeze(1)).squeeze(1)
-    violation = ((action < 0) | (action > 6) | ~ok) & live.squeeze(1)
-
-    # ---- ego column from the action ---------------------------------------------------
-    is_follow = (a_c >= 2) & (a_c <= 5)
-    j = (a_c - 2).clamp(0, 3)
-    ego_lead = torch.where(is_follow, j + 1, torch.zeros_like(j)).unsqueeze(1)
-    ego_off = torch.where(is_follow.unsqueeze(1), xl.gather(1, j.unsqueeze(1)), torch.zeros_like(sp_give))
-    ego_sp0 = torch.where(act_give[a_c].unsqueeze(1), sp_give, torch.full_like(sp_give, -_INF))
-    lead = torch.cat([ego_lead, lead_ep[:, 1:]], 1)
-    off = torch.cat([ego_off, torch.zeros_like(pos[:, 1:])], 1)
-    cpen = torch.cat([act_cpen[a_c].unsqueeze(1), cpen_ep[:, 1:]], 1)
-    sp0 = torch.cat([ego_sp0, sp0_ep[:, 1:]], 1)
-    lo = torch.cat([act_lo[a_c].unsqueeze(1), col_lo[1:].expand(B, -1)], 1)
-    hi = torch.cat([act_hi[a_c].unsqueeze(1), torch.full_like(pos[:, 1:], _INF)], 1)
-    jl = torch.cat([act_jl[a_c].unsqueeze(1), torch.full_like(pos[:, 1:], _INF)], 1)
-    njl = -jl
-    half_dt = 0.5 * dt
-
-    pos0, vel0, acc0, wait0 = pos, vel, acc, wait
-    pos_l: List[Tensor] = []
-    vel_l: List[Tensor] = []
-    acc_l: List[Tensor] = []
-    da_l: List[Tensor] = []
-    for _ in range(n_sub):
-        # gap to the moving leader (ring distance for the others; projected car j for the ego)
-        raw = pos - pos.gather(1, lead) + off
-        lv = vel.gather(1, lead)
-        alt = torch.addcmul(raw * col_m + col_c, col_tb, vel)
-        gd = (torch.where(raw < 0, alt, raw) + cpen).clamp_min(1e-3)
-        # gap to the standing obstacle, if any and not yet passed / waited out
-        gs = pos - sp0
-        gs = torch.where((gs > 0) & (wait < stop_duration), gs, torch.full_like(gs, _INF))
-        gap = torch.minimum(gd, gs)
-        vl = torch.where(gs < gd, torch.zeros_like(lv), lv)
-        # IDM
-        ss = (vel * torch.add(col_t, vel - vl, alpha=k_dv)).clamp_min(0.0) + s0
-        a_idm = amax * (1.0 - (vel * inv_v0).pow(delta) - (ss / gap).square())
-        # acceleration and jerk limits (only the ego has finite jerk limits)
-        da = (torch.clamp(a_idm, lo, hi) - acc).clamp(njl, jl)
-        acc = acc + da
-        vnew = torch.add(vel, acc, alpha=dt).clamp_min(0.0)
-        pos = torch.sub(pos, vel + vnew, alpha=half_dt)
-        vel = vnew
-        # stopping vehicles count the time they stand at their stop line
-        wait = torch.where((gs < near_stop) & (vnew < 0.05), wait + wait_dt, wait)
-        # re-entry at the start of the road (constant flow)
-        wrapped = pos < col_wrap
-        pos = torch.where(wrapped, pos + ring, pos)
-        wait = torch.where(wrapped, torch.zeros_like(wait), wait)
-        pos_l.append(pos)
-        vel_l.append(vel)
-        acc_l.append(acc)
-        da_l.append(da[:, 0])
-
-    P = torch.stack(pos_l, 1)  # [B, S, V]
-    pe = P[:, :, :1]
-    coll_BS = (((pe + xl.unsqueeze(1)).abs() < r_coll) & (P[:, :, 1:].abs() < r_coll)).any(-1)
-    goal_BS = P[:, :, 0] <= goal_pos
-    ev = coll_BS | goal_BS
-    cum = ev.cumsum(1)
-    before = cum == 0
-    first = ev & (cum == 1)
-    jerk_pen = (torch.stack(da_l, 1).square() * before).sum(1, keepdim=True) * pen_coef
-    coll = (coll_BS & first).any(1, keepdim=True)
-    ended = ev.any(1, keepdim=True)
-    goal = ended & ~coll
-    k = before.sum(1, keepdim=True)  # index of the terminal step, or n_sub if none
-    n_steps = torch.where(ended, k + 1, k)
-    idx = k.clamp_max(n_sub - 1).unsqueeze(2).expand(B, 1, P.shape[2])
-    pos_f = P.gather(1, idx).squeeze(1)
-    vel_f = torch.stack(vel_l, 1).gather(1, idx).squeeze(1)
-    acc_f = torch.stack(acc_l, 1).gather(1, idx).squeeze(1)
-    reward = (goal.to(pos.dtype) - coll.to(pos.dtype)) - jerk_pen
-    pos_f = torch.where(live, pos_f, pos0)
-    vel_f = torch.where(live, vel_f, vel0)
-    acc_f = torch.where(live, acc_f, acc0)
-    wait_f = torch.where(live, wait, wait0)
-    reward = torch.where(live, reward, torch.zeros_like(reward))
-    coll = coll & live
-    goal = goal & live
-    n_steps = torch.where(live, n_steps, torch.zeros_like(n_steps))
-    return pos_f, vel_f, acc_f, wait_f, reward, coll, goal, n_steps, violation
+#: number of per-decision parameters per column (see the module docstring)
+N_PARAMS = 7
+#: x coordinate used for the lane of an empty slot ("far away": never interacts, never NaN)
+FAR = 1.0e4
 
 
 def build_observation(
@@ -201,9 +68,9 @@ def build_observation(
     """Normalised observation ``[B, 27]`` in [-1, 1].
 
     ``[p^g_e, v_e, a_e]`` then, for slots j = 1..4, ``[p^{s,j}_e, p^{c,j}_e, p^{s,j}_o, p^{c,j}_o,
-    v^j_o, a^j_o]`` (all −1 for an empty slot). ``half_extent`` = lane_width/2 + vehicle_length/2
-    converts a centre distance to a crossing point into the front bumper's distance to the lane
-    edge (the start of the intersection).
+    v^j_o, a^j_o]``, each multiplied by its scale and clamped; an empty slot is all −1.
+    ``half_extent`` = lane_width/2 + vehicle_length/2 turns a centre distance to a crossing point
+    into the front bumper's distance to the near lane edge (the start of the intersection).
     """
     pe = pos[:, :1]
     ego = torch.cat([pe - goal_pos, vel[:, :1], acc[:, :1]], 1) * ego_scale
@@ -214,10 +81,176 @@ def build_observation(
     return torch.cat([ego.clamp(-1.0, 1.0), slots.flatten(1)], 1)
 
 
+def decision_step(
+    pos: Tensor,
+    vel: Tensor,
+    acc: Tensor,
+    wait: Tensor,
+    action: Tensor,
+    legal: Tensor,
+    terminated: Tensor,
+    truncated: Tensor,
+    collision: Tensor,
+    goal_reached: Tensor,
+    sim_steps: Tensor,
+    ego_tab: Tensor,
+    ego_lead_tab: Tensor,
+    prm_o: Tensor,
+    lead_o: Tensor,
+    inv_v0: Tensor,
+    wait_dt: Tensor,
+    xl: Tensor,
+    active: Tensor,
+    goal_pos: Tensor,
+    col_m: Tensor,
+    col_tb: Tensor,
+    col_t: Tensor,
+    col_wrap: Tensor,
+    ego_scale: Tensor,
+    slot_scale: Tensor,
+    n_sub: int,
+    max_steps: int,
+    dt: float,
+    ring: float,
+    s0: float,
+    amax: float,
+    k_dv: float,
+    delta: float,
+    stop_duration: float,
+    near_stop: float,
+    r_coll: float,
+    pen_coef: float,
+    half_extent: float,
+) -> Tuple[List[Tensor], Tensor, Tensor]:
+    """Simulate one decision (``n_sub`` simulation steps of ``dt``) for every row.
+
+    Shapes: ``B`` rows, ``V = 5`` columns, ``N = 4`` slots, ``A = 7`` actions, ``F = 7`` params.
+
+    Args:
+        pos, vel, acc, wait: ``[B, V]`` state (``wait``: time a stopping vehicle has stood at its line).
+        action: ``[B]`` int64 decisions (0..6). legal: ``[B, A]`` bool legal actions.
+        terminated, truncated, collision, goal_reached: ``[B, 1]`` bool flags before the step; rows
+            already done are not simulated (their state is returned unchanged, reward 0).
+        sim_steps: ``[B]`` int64 simulation steps taken so far in the episode.
+        ego_tab: ``[B, A, F]`` ego parameters per action; ego_lead_tab: ``[B, A]`` ego leader column.
+        prm_o: ``[B, F, N]`` parameters of the others; lead_o: ``[B, N]`` their leader columns.
+        inv_v0: ``[B, V]`` a_max^(1/δ)/v0 (IDM free-road term folded with a_max).
+        wait_dt: ``[B, V]`` 1 for stopping vehicles, 0 otherwise. xl: ``[B, N]`` lane x per slot.
+        active: ``[B, N]`` bool occupied slots. goal_pos: ``[B, 1]`` ego ``pos`` of the goal.
+        col_m, col_tb, col_t, col_wrap: ``[V]`` per-column constants (leader-distance factor,
+            behind time gap, √a_max-scaled IDM time gap, re-entry threshold).
+
+    Returns:
+        ``(new, obs, violation)``: ``new`` = [pos, vel, acc, wait, reward [B,1], collision, goal,
+        terminated, truncated, done ([B,1] bool), sim_steps [B]]; ``obs`` ``[B, 27]``;
+        ``violation`` ``[B]`` bool, live rows whose action is out of range or masked.
+    """
+    B = pos.shape[0]
+    V = pos.shape[1]
+    inf_t = torch.full_like(pos, float("inf"))
+    ninf_t = -inf_t
+    zero_t = torch.zeros_like(pos)
+    live = ~(terminated | truncated)
+    a_c = action.clamp(0, 6)
+    violation = ((action != a_c) | ~legal.gather(1, a_c.unsqueeze(1)).squeeze(1)) & live.squeeze(1)
+
+    # ---- per-decision parameters: ego column from the action, others from the episode ------
+    row = ego_tab.gather(1, a_c.view(B, 1, 1).expand(B, 1, ego_tab.shape[2])).transpose(1, 2)
+    prm = torch.cat([row, prm_o], 2)
+    thr, alt_c, cpen, sp0, lo, hi, jl = prm.unbind(1)
+    lead = torch.cat([ego_lead_tab.gather(1, a_c.unsqueeze(1)), lead_o], 1)
+    sp0 = torch.where(wait < stop_duration, sp0, ninf_t)
+    njl = -jl
+    half_dt = 0.5 * dt
+    sq_a = amax**0.5
+    s0s = s0 * sq_a
+    k_s = k_dv * sq_a
+
+    pos_l: List[Tensor] = [pos]
+    vel_l: List[Tensor] = [vel]
+    acc_l: List[Tensor] = [acc]
+    da_l: List[Tensor] = []
+    p, v, a = pos, vel, acc
+    for _ in range(n_sub):
+        # moving leader: gap to the vehicle ahead (ring) or to the projected car j (ego)
+        raw = p - p.gather(1, lead)
+        lv = v.gather(1, lead)
+        alt = torch.addcmul(torch.addcmul(alt_c, raw, col_m), col_tb, v)
+        gd = (torch.where(raw < thr, alt, raw) + cpen).clamp_min(1e-3)
+        # standing obstacle (intersection start for give way / fallback, stop line), if ahead
+        gs = p - sp0
+        gs = torch.where(gs > 0, gs, inf_t)
+        to_obstacle = gs < gd
+        gap = torch.where(to_obstacle, gs, gd)
+        dv = torch.where(to_obstacle, v, v - lv)
+        # IDM, a_max folded in: a = a_max - (v a_max^(1/δ)/v0)^δ - (√a_max s*/s)²
+        ss = (v * torch.add(col_t, dv, alpha=k_s)).clamp_min(0.0) + s0s
+        a_idm = (amax - (v * inv_v0).pow(delta)) - (ss / gap).square()
+        # acceleration and jerk limits (only the ego has finite jerk limits)
+        da = (torch.clamp(a_idm, lo, hi) - a).clamp(njl, jl)
+        a = a + da
+        v_new = torch.add(v, a, alpha=dt).clamp_min(0.0)
+        p = torch.sub(p, v + v_new, alpha=half_dt)
+        v = v_new
+        pos_l.append(p)
+        vel_l.append(v)
+        acc_l.append(a)
+        da_l.append(da)
+
+    # ---- events over the decision's steps: first collision / goal ends the episode ---------
+    P = torch.stack(pos_l, 1)  # [B, S+1, V]; index 0 = state before the step
+    Pn = P[:, 1:]
+    pe = Pn[:, :, :1]
+    coll_BS = (((pe + xl.unsqueeze(1)).abs() < r_coll) & (Pn[:, :, 1:].abs() < r_coll)).any(2)
+    ev = coll_BS | (Pn[:, :, 0] <= goal_pos)
+    cum = ev.cumsum(1)
+    before = cum == 0
+    jerk_pen = (torch.stack(da_l, 1)[:, :, 0].square() * before).sum(1, keepdim=True) * pen_coef
+    coll = (coll_BS & ev & (cum == 1)).any(1, keepdim=True) & live
+    ended = ev.any(1, keepdim=True) & live
+    goal = ended & ~coll
+    # index (in the history) of the state to keep: the terminal step, the last step, or 0 if done
+    k = ((before.sum(1, keepdim=True) + 1).clamp_max(n_sub)) * live
+    H = torch.cat([P, torch.stack(vel_l, 1), torch.stack(acc_l, 1)], 2)
+    Hk = H.gather(1, k.unsqueeze(2).expand(B, 1, 3 * V)).squeeze(1)
+    pos_f, vel_f, acc_f = Hk.split(V, 1)
+    reward = torch.where(live, (goal.to(pos.dtype) - coll.to(pos.dtype)) - jerk_pen, zero_t[:, :1])
+    # stopping vehicles count the time they stand at their stop line (once per decision)
+    gsf = pos_f - sp0
+    standing = (gsf > 0) & (gsf < near_stop) & (vel_f < 0.05)
+    wait_f = torch.where(standing, wait + wait_dt * (float(n_sub) * dt), wait)
+    # re-entry at the start of the road (constant flow)
+    wrapped = pos_f < col_wrap
+    pos_f = torch.where(wrapped, pos_f + ring, pos_f)
+    wait_f = torch.where(wrapped, zero_t, wait_f)
+
+    sim_new = sim_steps + k.squeeze(1)
+    term_new = terminated | coll | goal
+    trunc_new = truncated | (live & ~ended & (sim_new.unsqueeze(1) >= max_steps))
+    obs = build_observation(pos_f, vel_f, acc_f, xl, active, goal_pos, half_extent, ego_scale, slot_scale)
+    new = [
+        pos_f,
+        vel_f,
+        acc_f,
+        wait_f,
+        reward,
+        collision | coll,
+        goal_reached | goal,
+        term_new,
+        trunc_new,
+        term_new | trunc_new,
+        sim_new,
+    ]
+    return new, obs, violation
+
+
 def sample_episodes(
     U: Tensor,
     scen_cum: Tensor,
     scen_code: Tensor,
+    act_lo: Tensor,
+    act_hi: Tensor,
+    act_jl: Tensor,
     n_min: int,
     n_max: int,
     lane_width: float,
@@ -233,26 +266,29 @@ def sample_episodes(
     ood_speed: float,
     stop_probability: float,
     top_probability: float,
-    dt: float,
     ego_speed: float,
     ego_v0: float,
-) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Draw new episodes from uniforms ``U`` ``[B, 19]`` (always all 19 used, in the same order).
+    ring: float,
+    other_max_decel: float,
+    amax: float,
+    delta: float,
+) -> List[Tensor]:
+    """Draw new episodes from uniforms ``U`` ``[B, 19]`` (all 19 columns always used, in order).
 
     Column use: 0 scenario, 1 number of vehicles N, 2 ego start distance, 3..6 slot start
     positions, 7..10 desired speeds, 11..14 stop intentions, 15..18 lanes (bidirectional only).
-    ``ood_speed <= 0`` means "no OOD speed" (the drawn speeds are kept).
+    ``ood_speed <= 0`` means no OOD speed; otherwise it replaces every drawn desired speed (the
+    draws are the same, so a seed gives the same scenarios with only the speeds changed).
 
-    Slots 0..N-1 (observation slots 1..N) are the generated vehicles in generation order. On each
-    lane the start positions are uniform over the configurations in [other_d_min, other_d_max]
-    whose centres are at least ``spawn_gap`` apart (sorted-uniform trick), so vehicles never spawn
-    overlapping; a slot's position is independent of its index.
+    Slots 0..N-1 (observation slots 1..N) are the vehicles in generation order. On each lane the
+    start positions are uniform over the configurations in [other_d_min, other_d_max] whose
+    centres are at least ``spawn_gap`` apart (sorted-uniform trick), so vehicles never spawn
+    overlapping and a slot's position does not depend on its index.
 
-    Returns ``(scen_n [B,2] (scenario code, N), pos, vel, lead, cpen, sp0, inv_v0, wait_dt
-    (all [B,V]), xl [B,N], flags [B,N,3] (active, from_top, stop), desired [B,N],
-    geo [B,2] (sp_give, goal_pos))``.
+    Returns the list ``[scenario [B], n [B], pos, vel, inv_v0, wait_dt (all [B,V]), xl [B,N],
+    active, from_top, stop ([B,N] bool), desired [B,N], sp_give [B,1], goal_pos [B,1],
+    ego_tab [B,A,F], ego_lead_tab [B,A], prm_o [B,F,N], lead_o [B,N], legal [B,A]]``.
     """
-    B = U.shape[0]
     NV = 4
     inf = float("inf")
     sidx = (U[:, 0:1] >= scen_cum[:-1].unsqueeze(0)).sum(1)
@@ -262,10 +298,11 @@ def sample_episodes(
     slot = torch.arange(NV, device=U.device).unsqueeze(0)
     active = slot < n.unsqueeze(1)
     half_w = 0.5 * lane_width
-    from_top = torch.where(is_bi, U[:, 15:19] < top_probability, torch.ones_like(active))
-    x_lane = torch.where(from_top, torch.full_like(U[:, 15:19], -half_w), torch.full_like(U[:, 15:19], half_w))
-    x_lane = torch.where(is_bi, x_lane, torch.zeros_like(x_lane))
-    xl = torch.where(active, x_lane, torch.full_like(x_lane, inf))
+    ul = U[:, 15:19]
+    from_top = torch.where(is_bi, ul < top_probability, torch.ones_like(active))
+    x_lane = torch.where(from_top, torch.full_like(ul, -half_w), torch.full_like(ul, half_w))
+    x_lane = torch.where(is_bi, x_lane, torch.zeros_like(ul))
+    xl = torch.where(active, x_lane, torch.full_like(ul, 1.0e4))  # FAR
     zero1 = torch.zeros_like(U[:, :1])
     x_first = torch.where(is_bi, zero1 - half_w, zero1)
     x_last = torch.where(is_bi, zero1 + half_w, zero1)
@@ -284,22 +321,68 @@ def sample_episodes(
     match = same & (rank.unsqueeze(1) == target.unsqueeze(2))
     lead_o = match.to(torch.int64).argmax(2) + 1
     has_lead = active & (n_lane > 1)
-    cpen_o = torch.where(has_lead, torch.full_like(u, -length), torch.full_like(u, inf))
     desired = speed_min + U[:, 7:11] * (speed_max - speed_min)
     if ood_speed > 0:
         desired = torch.full_like(desired, ood_speed)
     stop = (U[:, 11:15] < stop_probability) & active
     half_ext = half_w + 0.5 * length
-    sp0_o = torch.where(stop, torch.full_like(u, half_ext), torch.full_like(u, -inf))
-    wait_dt_o = torch.where(stop, torch.full_like(u, dt), torch.zeros_like(u))
+    full_o = torch.ones_like(u)
+    prm_o = torch.stack(
+        [
+            torch.zeros_like(u),  # thr
+            full_o * ring,  # alt_c
+            torch.where(has_lead, full_o * -length, full_o * inf),  # cpen
+            torch.where(stop, full_o * half_ext, full_o * -inf),  # sp0 (stop line)
+            full_o * -other_max_decel,  # lo
+            full_o * inf,  # hi
+            full_o * inf,  # jl
+        ],
+        1,
+    )
+    # ego parameter table, one row per action: 0 take way, 1 give way, 2..5 follow car 1..4, 6 fallback
+    A = act_lo.shape[0]
+    B = U.shape[0]
+    a_idx = torch.arange(A, device=U.device)
+    is_follow = ((a_idx >= 2) & (a_idx <= 5)).unsqueeze(0)
+    is_give = ((a_idx == 1) | (a_idx == 6)).unsqueeze(0)
+    xl_a = torch.cat([zero1, zero1, xl, zero1], 1)  # [B, A]
+    full_e = torch.ones(B, A, dtype=U.dtype, device=U.device)
+    ego_tab = torch.stack(
+        [
+            torch.where(is_follow, -xl_a, 0.0 * full_e),  # thr
+            torch.where(is_follow, length - xl_a, length * full_e),  # alt_c
+            torch.where(is_follow, xl_a - length, inf * full_e),  # cpen
+            torch.where(is_give, sp_give.expand(B, A), -inf * full_e),  # sp0 (start of the intersection)
+            act_lo.unsqueeze(0).expand(B, A),
+            act_hi.unsqueeze(0).expand(B, A),
+            act_jl.unsqueeze(0).expand(B, A),
+        ],
+        2,
+    )
+    ego_lead_tab = torch.where(is_follow, a_idx.unsqueeze(0) - 1, torch.zeros_like(a_idx).unsqueeze(0)).expand(B, A)
+    scale = amax ** (1.0 / delta)
     pos = torch.cat([pos_e, pos_o], 1)
-    vel = torch.cat([torch.full_like(pos_e, ego_speed), desired], 1)
-    lead = torch.cat([torch.zeros_like(lead_o[:, :1]), lead_o], 1)
-    cpen = torch.cat([zero1, cpen_o], 1)
-    sp0 = torch.cat([zero1, sp0_o], 1)
-    inv_v0 = torch.cat([torch.full_like(pos_e, 1.0 / ego_v0), 1.0 / desired], 1)
-    wait_dt = torch.cat([zero1, wait_dt_o], 1)
-    scen_n = torch.stack([scenario, n], 1)
-    flags = torch.stack([active, from_top, stop], 2)
-    geo = torch.cat([sp_give, goal_pos], 1)
-    return scen_n, pos, vel, lead, cpen, sp0, inv_v0, wait_dt, xl, flags, desired, geo
+    vel = torch.cat([zero1 + ego_speed, desired], 1)
+    inv_v0 = torch.cat([zero1 + scale / ego_v0, scale / desired], 1)
+    wait_dt = torch.cat([zero1, stop.to(U.dtype)], 1)
+    legal = torch.cat([torch.ones_like(active[:, :2]), active, torch.ones_like(active[:, :1])], 1)
+    return [
+        scenario,
+        n,
+        pos,
+        vel,
+        inv_v0,
+        wait_dt,
+        xl,
+        active,
+        from_top,
+        stop,
+        desired,
+        sp_give,
+        goal_pos,
+        ego_tab,
+        ego_lead_tab.contiguous(),
+        prm_o,
+        lead_o,
+        legal,
+    ]

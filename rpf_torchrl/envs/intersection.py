@@ -151,9 +151,10 @@ class IntersectionEnv(EnvBase):
         self._make_constants()
         self._make_state()
         self._make_specs()
+        self._flat = len(batch_size) == 1
         self._step_fn = _backend_fn("decision_step", cfg.backend)
-        self._obs_fn = _backend_fn("build_observation", cfg.backend)
-        self._sample_fn = _backend_fn("sample_episodes", "jit" if cfg.backend == "jit" else "eager")
+        self._obs_fn = _backend_fn("build_observation", "eager" if cfg.backend == "eager" else "jit")
+        self._sample_fn = _backend_fn("sample_episodes", "eager" if cfg.backend == "eager" else "jit")
         self._set_seed(seed)
 
     # ------------------------------------------------------------------ setup
@@ -161,22 +162,17 @@ class IntersectionEnv(EnvBase):
         c = self.config
         dev = self.device
         inf = float("inf")
-        L = c.vehicle_length
         ring = c.road_before + c.road_after
         f32 = dict(dtype=torch.float32, device=dev)
-        self._ring = ring
         consts = {
             "col_m": torch.tensor([0.0] + [1.0] * MAX_VEHICLES, **f32),
-            "col_c": torch.tensor([L] + [ring] * MAX_VEHICLES, **f32),
             "col_tb": torch.tensor([c.follow_behind_time_gap] + [0.0] * MAX_VEHICLES, **f32),
-            "col_t": torch.tensor([c.ego_time_gap] + [c.other_time_gap] * MAX_VEHICLES, **f32),
-            "col_lo": torch.tensor([-inf] + [-c.other_max_decel] * MAX_VEHICLES, **f32),
+            "col_t": torch.tensor([c.ego_time_gap] + [c.other_time_gap] * MAX_VEHICLES, **f32)
+            * math.sqrt(c.idm_accel),
             "col_wrap": torch.tensor([-inf] + [-c.road_after] * MAX_VEHICLES, **f32),
             "act_lo": torch.tensor([-c.ego_max_decel] * N_ACTIONS + [-c.fallback_max_decel], **f32),
             "act_hi": torch.tensor([c.ego_max_accel] * N_ACTIONS + [c.fallback_max_accel], **f32),
             "act_jl": torch.tensor([c.ego_max_jerk * c.sim_dt] * N_ACTIONS + [inf], **f32),
-            "act_cpen": torch.tensor([inf, inf] + [-L] * MAX_VEHICLES + [inf], **f32),
-            "act_give": torch.tensor([False, True] + [False] * MAX_VEHICLES + [True], dtype=torch.bool, device=dev),
             "ego_scale": torch.tensor([1 / c.obs_distance_scale, 1 / c.obs_speed_scale, 1 / c.obs_accel_scale], **f32),
             "slot_scale": torch.tensor(
                 [1 / c.obs_distance_scale] * 4 + [1 / c.obs_speed_scale, 1 / c.obs_accel_scale], **f32
@@ -187,55 +183,120 @@ class IntersectionEnv(EnvBase):
         consts["scen_code"] = torch.tensor([SCENARIOS.index(n) for n in c.scenarios], dtype=torch.int64, device=dev)
         for k, v in consts.items():
             self.register_buffer("_c_" + k, v, persistent=False)
-        self._floats = dict(
-            dt=c.sim_dt,
-            ring=ring,
-            s0=c.idm_min_gap,
-            amax=c.idm_accel,
-            k_dv=1.0 / (2.0 * math.sqrt(c.idm_accel * c.idm_decel)),
-            delta=c.idm_delta,
-            stop_duration=c.stop_duration,
-            near_stop=c.idm_min_gap + 1.0,
-            r_coll=0.5 * (c.vehicle_length + c.vehicle_width),
-            pen_coef=(c.sim_dt / c.max_time) / (c.ego_max_jerk * c.sim_dt) ** 2,
+        self._ring = ring
+        self._half_extent = 0.5 * c.lane_width + 0.5 * c.vehicle_length
+        self._step_floats = (
+            c.max_sim_steps,
+            c.sim_dt,
+            ring,
+            c.idm_min_gap,
+            c.idm_accel,
+            1.0 / (2.0 * math.sqrt(c.idm_accel * c.idm_decel)),
+            c.idm_delta,
+            c.stop_duration,
+            c.idm_min_gap + 1.0,  # a stopping vehicle "stands at its line" within s0 + 1 m of it
+            0.5 * (c.vehicle_length + c.vehicle_width),  # boxes at right angles overlap iff both |d| < (L+W)/2
+            (c.sim_dt / c.max_time) / (c.ego_max_jerk * c.sim_dt) ** 2,
+            self._half_extent,
         )
-        self._half_extent = 0.5 * c.lane_width + 0.5 * L
+        self._sample_args = (
+            c.n_vehicles_min,
+            c.n_vehicles_max,
+            c.lane_width,
+            c.vehicle_length,
+            c.goal_distance,
+            c.ego_start_distance_min,
+            c.ego_start_distance_max,
+            c.other_start_distance_min,
+            c.other_start_distance_max,
+            c.min_spawn_gap,
+            c.other_speed_min,
+            c.other_speed_max,
+            -1.0 if c.ood_speed is None else float(c.ood_speed),
+            c.stop_probability,
+            c.top_probability,
+            c.ego_start_speed,
+            c.ego_desired_speed,
+            ring,
+            c.other_max_decel,
+            c.idm_accel,
+            c.idm_delta,
+        )
+
+    #: names of the tensors returned by dynamics.sample_episodes, in order (all stored as buffers)
+    _EPISODE_KEYS = (
+        "scenario_B",
+        "n_vehicles_B",
+        "pos_BV",
+        "vel_BV",
+        "inv_v0_BV",
+        "wait_dt_BV",
+        "xl_BN",
+        "active_BN",
+        "from_top_BN",
+        "stop_BN",
+        "desired_BN",
+        "sp_give_B1",
+        "goal_pos_B1",
+        "ego_tab_BAF",
+        "ego_lead_BA",
+        "prm_o_BFN",
+        "lead_o_BN",
+        "legal_BA",
+    )
+    #: names of the tensors updated by dynamics.decision_step, in order
+    _STEP_KEYS = (
+        "pos_BV",
+        "vel_BV",
+        "acc_BV",
+        "wait_BV",
+        "reward_B1",
+        "collision_B1",
+        "goal_B1",
+        "terminated_B1",
+        "truncated_B1",
+        "done_B1",
+        "sim_steps_B",
+    )
 
     def _make_state(self) -> None:
         nb, dev = self._nb, self.device
         f = dict(dtype=torch.float32, device=dev)
         b = dict(dtype=torch.bool, device=dev)
         i = dict(dtype=torch.int64, device=dev)
+        A, F, N = N_ACTIONS + 1, dynamics.N_PARAMS, MAX_VEHICLES
         bufs = {
-            # dynamic state: [B, V] with column 0 = ego, 1..4 = slots
+            # dynamic state: [B, V] with column 0 = ego, 1..4 = slots 1..4
             "pos_BV": torch.zeros(nb, _V, **f),
             "vel_BV": torch.zeros(nb, _V, **f),
             "acc_BV": torch.zeros(nb, _V, **f),
             "wait_BV": torch.zeros(nb, _V, **f),
-            # per-episode constants
-            "lead_BV": torch.zeros(nb, _V, **i),
-            "cpen_BV": torch.zeros(nb, _V, **f),
-            "sp0_BV": torch.zeros(nb, _V, **f),
-            "inv_v0_BV": torch.ones(nb, _V, **f),
-            "wait_dt_BV": torch.zeros(nb, _V, **f),
-            "xl_BN": torch.full((nb, MAX_VEHICLES), float("inf"), **f),
-            "active_BN": torch.zeros(nb, MAX_VEHICLES, **b),
-            "from_top_BN": torch.ones(nb, MAX_VEHICLES, **b),
-            "stop_BN": torch.zeros(nb, MAX_VEHICLES, **b),
-            "desired_BN": torch.zeros(nb, MAX_VEHICLES, **f),
-            "sp_give_B1": torch.zeros(nb, 1, **f),
-            "goal_pos_B1": torch.zeros(nb, 1, **f),
+            # per-episode constants (see dynamics.sample_episodes)
             "scenario_B": torch.zeros(nb, **i),
             "n_vehicles_B": torch.zeros(nb, **i),
-            "legal_BA": torch.ones(nb, N_ACTIONS + 1, **b),
+            "inv_v0_BV": torch.ones(nb, _V, **f),
+            "wait_dt_BV": torch.zeros(nb, _V, **f),
+            "xl_BN": torch.full((nb, N), dynamics.FAR, **f),
+            "active_BN": torch.zeros(nb, N, **b),
+            "from_top_BN": torch.ones(nb, N, **b),
+            "stop_BN": torch.zeros(nb, N, **b),
+            "desired_BN": torch.zeros(nb, N, **f),
+            "sp_give_B1": torch.zeros(nb, 1, **f),
+            "goal_pos_B1": torch.zeros(nb, 1, **f),
+            "ego_tab_BAF": torch.zeros(nb, A, F, **f),
+            "ego_lead_BA": torch.zeros(nb, A, **i),
+            "prm_o_BFN": torch.zeros(nb, F, N, **f),
+            "lead_o_BN": torch.ones(nb, N, **i),
+            "legal_BA": torch.ones(nb, A, **b),
             # counters and flags
             "sim_steps_B": torch.zeros(nb, **i),
             "decisions_B": torch.zeros(nb, **i),
-            "terminated_B1": torch.zeros(nb, 1, **b),
-            "truncated_B1": torch.zeros(nb, 1, **b),
+            "reward_B1": torch.zeros(nb, 1, **f),
             "collision_B1": torch.zeros(nb, 1, **b),
             "goal_B1": torch.zeros(nb, 1, **b),
-            "reward_B1": torch.zeros(nb, 1, **f),
+            "terminated_B1": torch.zeros(nb, 1, **b),
+            "truncated_B1": torch.zeros(nb, 1, **b),
+            "done_B1": torch.zeros(nb, 1, **b),
         }
         for k, v in bufs.items():
             self.register_buffer(k, v)
@@ -303,35 +364,41 @@ class IntersectionEnv(EnvBase):
         return self._schedule[self._phase % len(self._schedule)]
 
     # ------------------------------------------------------------------ core
-    def _outputs(self, reward: Optional[torch.Tensor]) -> TensorDict:
-        bs = self.batch_size
-        obs = self._obs_fn(
-            self.pos_BV,
-            self.vel_BV,
-            self.acc_BV,
-            self.xl_BN,
-            self.active_BN,
-            self.goal_pos_B1,
+    def _observation(self) -> torch.Tensor:
+        bf = self._buffers
+        return self._obs_fn(
+            bf["pos_BV"],
+            bf["vel_BV"],
+            bf["acc_BV"],
+            bf["xl_BN"],
+            bf["active_BN"],
+            bf["goal_pos_B1"],
             self._half_extent,
-            self._c_ego_scale,
-            self._c_slot_scale,
+            bf["_c_ego_scale"],
+            bf["_c_slot_scale"],
         )
-        term, trunc = self.terminated_B1, self.truncated_B1
+
+    def _outputs(self, obs: torch.Tensor, with_reward: bool) -> TensorDict:
+        bf = self._buffers
         out = {
-            "observation": obs.reshape(*bs, OBS_DIM),
-            "action_mask": self.legal_BA[:, :N_ACTIONS].reshape(*bs, N_ACTIONS),
-            "collision": self.collision_B1.reshape(*bs, 1),
-            "goal_reached": self.goal_B1.reshape(*bs, 1),
-            "terminated": term.reshape(*bs, 1),
-            "truncated": trunc.reshape(*bs, 1),
-            "done": (term | trunc).reshape(*bs, 1),
+            "observation": obs,
+            "action_mask": bf["legal_BA"][:, :N_ACTIONS].clone(),
+            "collision": bf["collision_B1"],
+            "goal_reached": bf["goal_B1"],
+            "terminated": bf["terminated_B1"],
+            "truncated": bf["truncated_B1"],
+            "done": bf["done_B1"],
         }
-        if reward is not None:
-            out["reward"] = reward.reshape(*bs, 1)
-        return TensorDict(out, batch_size=bs, device=self.device)
+        if with_reward:
+            out["reward"] = bf["reward_B1"]
+        if not self._flat:
+            bs = self.batch_size
+            out = {k: v.reshape(*bs, v.shape[-1]) for k, v in out.items()}
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: Optional[TensorDictBase] = None, **kwargs) -> TensorDictBase:
         nb = self._nb
+        bf = self._buffers
         rm = None
         if tensordict is not None:
             r = tensordict.get("_reset", None)
@@ -339,143 +406,81 @@ class IntersectionEnv(EnvBase):
                 rm = r.reshape(nb, -1).any(1)
                 if bool(rm.all()):
                     rm = None
-        c = self.config
         U = torch.rand(nb, _N_UNIFORMS, generator=self._generator, device=self.device)
-        (scen_n, pos, vel, lead, cpen, sp0, inv_v0, wait_dt, xl, flags, desired, geo) = self._sample_fn(
+        episode = self._sample_fn(
             U,
-            self._c_scen_cum,
-            self._c_scen_code,
-            c.n_vehicles_min,
-            c.n_vehicles_max,
-            c.lane_width,
-            c.vehicle_length,
-            c.goal_distance,
-            c.ego_start_distance_min,
-            c.ego_start_distance_max,
-            c.other_start_distance_min,
-            c.other_start_distance_max,
-            c.min_spawn_gap,
-            c.other_speed_min,
-            c.other_speed_max,
-            -1.0 if c.ood_speed is None else float(c.ood_speed),
-            c.stop_probability,
-            c.top_probability,
-            c.sim_dt,
-            c.ego_start_speed,
-            c.ego_desired_speed,
+            bf["_c_scen_cum"],
+            bf["_c_scen_code"],
+            bf["_c_act_lo"],
+            bf["_c_act_hi"],
+            bf["_c_act_jl"],
+            *self._sample_args,
         )
-        active = flags[..., 0]
-        legal = torch.cat(
-            [torch.ones_like(active[:, :2]), active, torch.ones_like(active[:, :1])], 1
-        )
-        new = {
-            "pos_BV": pos,
-            "vel_BV": vel,
-            "acc_BV": torch.zeros_like(pos),
-            "wait_BV": torch.zeros_like(pos),
-            "lead_BV": lead,
-            "cpen_BV": cpen,
-            "sp0_BV": sp0,
-            "inv_v0_BV": inv_v0,
-            "wait_dt_BV": wait_dt,
-            "xl_BN": xl,
-            "active_BN": active,
-            "from_top_BN": flags[..., 1],
-            "stop_BN": flags[..., 2],
-            "desired_BN": desired,
-            "sp_give_B1": geo[:, :1],
-            "goal_pos_B1": geo[:, 1:],
-            "scenario_B": scen_n[:, 0],
-            "n_vehicles_B": scen_n[:, 1],
-            "legal_BA": legal,
-            "sim_steps_B": torch.zeros_like(self.sim_steps_B),
-            "decisions_B": torch.zeros_like(self.decisions_B),
-            "terminated_B1": torch.zeros_like(self.terminated_B1),
-            "truncated_B1": torch.zeros_like(self.truncated_B1),
-            "collision_B1": torch.zeros_like(self.collision_B1),
-            "goal_B1": torch.zeros_like(self.goal_B1),
-            "reward_B1": torch.zeros_like(self.reward_B1),
-        }
+        new = dict(zip(self._EPISODE_KEYS, episode))
+        for k in ("acc_BV", "wait_BV", "sim_steps_B", "decisions_B", "reward_B1", "collision_B1", "goal_B1",
+                  "terminated_B1", "truncated_B1", "done_B1"):
+            new[k] = torch.zeros_like(bf[k])
         if rm is None:
             self._phase = 0
-            for k, v in new.items():
-                setattr(self, k, v)
+            bf.update(new)
         else:
             for k, v in new.items():
-                old = getattr(self, k)
-                m = rm.reshape(nb, *([1] * (old.dim() - 1)))
-                setattr(self, k, torch.where(m, v, old))
-        spec_mask = self.legal_BA.clone()
+                old = bf[k]
+                bf[k] = torch.where(rm.reshape(nb, *([1] * (old.dim() - 1))), v, old)
+        spec_mask = bf["legal_BA"].clone()
         spec_mask[:, FALLBACK_ACTION] = False
         self.action_spec.update_mask(spec_mask.reshape(*self.batch_size, N_ACTIONS + 1))
-        return self._outputs(None)
+        return self._outputs(self._observation(), False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         nb = self._nb
+        bf = self._buffers
         action = tensordict.get("action")
         if action.dtype.is_floating_point or action.dtype == torch.bool or action.numel() != nb:
             raise ValueError(
                 f"action must be an integer tensor of shape {list(self.batch_size)} with values in "
                 f"0..{FALLBACK_ACTION}, got dtype={action.dtype}, shape={list(action.shape)}"
             )
-        a = action.reshape(nb).to(torch.int64)
-        live = ~(self.terminated_B1 | self.truncated_B1)
+        a = action.reshape(nb)
+        if a.dtype != torch.int64:
+            a = a.to(torch.int64)
         n_sub = self._schedule[self._phase % len(self._schedule)]
-        fl = self._floats
-        pos, vel, acc, wait, reward, coll, goal, n_steps, viol = self._step_fn(
-            self.pos_BV,
-            self.vel_BV,
-            self.acc_BV,
-            self.wait_BV,
+        new, obs, viol = self._step_fn(
+            bf["pos_BV"],
+            bf["vel_BV"],
+            bf["acc_BV"],
+            bf["wait_BV"],
             a,
-            self.legal_BA,
-            live,
-            self.lead_BV,
-            self.cpen_BV,
-            self.sp0_BV,
-            self.inv_v0_BV,
-            self.wait_dt_BV,
-            self.xl_BN,
-            self.sp_give_B1,
-            self.goal_pos_B1,
-            self._c_col_m,
-            self._c_col_c,
-            self._c_col_tb,
-            self._c_col_t,
-            self._c_col_lo,
-            self._c_col_wrap,
-            self._c_act_lo,
-            self._c_act_hi,
-            self._c_act_jl,
-            self._c_act_cpen,
-            self._c_act_give,
+            bf["legal_BA"],
+            bf["terminated_B1"],
+            bf["truncated_B1"],
+            bf["collision_B1"],
+            bf["goal_B1"],
+            bf["sim_steps_B"],
+            bf["ego_tab_BAF"],
+            bf["ego_lead_BA"],
+            bf["prm_o_BFN"],
+            bf["lead_o_BN"],
+            bf["inv_v0_BV"],
+            bf["wait_dt_BV"],
+            bf["xl_BN"],
+            bf["active_BN"],
+            bf["goal_pos_B1"],
+            bf["_c_col_m"],
+            bf["_c_col_tb"],
+            bf["_c_col_t"],
+            bf["_c_col_wrap"],
+            bf["_c_ego_scale"],
+            bf["_c_slot_scale"],
             n_sub,
-            fl["dt"],
-            fl["ring"],
-            fl["s0"],
-            fl["amax"],
-            fl["k_dv"],
-            fl["delta"],
-            fl["stop_duration"],
-            fl["near_stop"],
-            fl["r_coll"],
-            fl["pen_coef"],
+            *self._step_floats,
         )
         if self.config.check_actions and bool(viol.any()):
             raise ValueError(self._describe_violation(a, viol))
         self._phase += 1
-        self.pos_BV, self.vel_BV, self.acc_BV, self.wait_BV = pos, vel, acc, wait
-        self.sim_steps_B = self.sim_steps_B + n_steps.squeeze(1)
-        self.decisions_B = self.decisions_B + live.squeeze(1)
-        term_now = coll | goal
-        self.collision_B1 = self.collision_B1 | coll
-        self.goal_B1 = self.goal_B1 | goal
-        self.terminated_B1 = self.terminated_B1 | term_now
-        self.truncated_B1 = self.truncated_B1 | (
-            live & ~term_now & (self.sim_steps_B.unsqueeze(1) >= self.config.max_sim_steps)
-        )
-        self.reward_B1 = reward
-        return self._outputs(reward)
+        bf["decisions_B"] = bf["decisions_B"] + (~bf["done_B1"]).squeeze(1)
+        bf.update(zip(self._STEP_KEYS, new))
+        return self._outputs(obs, True)
 
     def _describe_violation(self, a: torch.Tensor, viol: torch.Tensor) -> str:
         rows = viol.nonzero().flatten().tolist()
