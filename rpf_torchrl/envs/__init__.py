@@ -13,6 +13,10 @@ from rpf_torchrl.envs.intersection import (
     OBS_FEATURES,
     IntersectionEnv,
 )
+from rpf_torchrl.envs.render import render_scene, save_gif
+from rpf_torchrl.envs.gym_wrapper import GYM_ID, IntersectionGymEnv, MaskedDiscrete, register_gym
+
+register_gym()
 
 __all__ = [
     "IntersectionEnv",
@@ -24,4 +28,10 @@ __all__ = [
     "ACTION_NAMES",
     "MAX_VEHICLES",
     "SCENARIOS",
+    "render_scene",
+    "save_gif",
+    "GYM_ID",
+    "IntersectionGymEnv",
+    "MaskedDiscrete",
+    "register_gym",
 ]
