@@ -31,11 +31,20 @@ import numpy as np
 import torch
 
 from rpf_torchrl.config import AgentConfig, Config, EvaluationConfig, NetworkConfig
-from rpf_torchrl.envs import IntersectionConfig, IntersectionEnv
+from rpf_torchrl.envs import ACTION_NAMES, IntersectionConfig, IntersectionEnv
 from rpf_torchrl.modules import EnsembleQNetwork, make_gated_actor
 
-#: Decisions per second on average (25 Hz simulation, 6.25 simulation steps per decision).
-DECISION_HZ = 4.0
+
+
+def decision_hz(env_cfg: IntersectionConfig) -> float:
+    """Decisions per second on average (paper: 25 Hz simulation, 6.25 simulation steps per decision)."""
+    schedule = list(env_cfg.substep_schedule)
+    return len(schedule) / (sum(schedule) * env_cfg.sim_dt)
+
+
+def max_decisions(env_cfg: IntersectionConfig) -> int:
+    """An upper bound on the decisions of one episode (the timeout, plus a margin)."""
+    return int(math.ceil(env_cfg.max_time * decision_hz(env_cfg))) + 8
 
 
 @dataclass
@@ -99,7 +108,7 @@ class TestSet:
     def __init__(self, env_cfg: IntersectionConfig, eval_cfg: EvaluationConfig):
         self.env_cfg = env_cfg
         self.eval_cfg = eval_cfg
-        self.max_decisions = int(math.ceil(env_cfg.timeout * DECISION_HZ)) + 8
+        self.max_decisions = max_decisions(env_cfg)
 
     def run(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf, ood_speed: float | None = None) -> Episodes:
         """Play every test episode once with the (gated) mean-greedy policy of ``net``."""
@@ -256,15 +265,12 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
                 ood_max_cv.append((v, eps.max_cv()))
         result["ood"][f"{v:g}"] = row
     id_max = plain.max_cv()
-    beyond = [m for v, m in ood_max_cv if v > cfg.env.desired_speed_max]
+    beyond = [m for v, m in ood_max_cv if v > cfg.env.other_speed_max]
     result["auc"] = {
         "collision_vs_normal": roc_auc(id_max[plain.collision], id_max[~plain.collision]),
         "ood_vs_in_distribution": roc_auc(np.concatenate(beyond) if beyond else np.array([]), id_max),
     }
     return result
-
-
-ACTION_NAMES = ("take way", "give way", "follow car 1", "follow car 2", "follow car 3", "follow car 4", "a_safe")
 
 
 def render_episode(net: EnsembleQNetwork, cfg: Config, path: str | os.PathLike, *, episode: int = 0,
@@ -282,10 +288,11 @@ def render_episode(net: EnsembleQNetwork, cfg: Config, path: str | os.PathLike, 
     frames = []
     with torch.no_grad():
         td = env.reset()
-        for t in range(int(math.ceil(env_cfg.timeout * DECISION_HZ)) + 8):
+        hz = decision_hz(env_cfg)
+        for t in range(max_decisions(env_cfg)):
             td = actor(td)
             a = int(td["action"][episode])
-            text = f"t={t / DECISION_HZ:5.2f} s  {ACTION_NAMES[a]}  c_v={float(td['action_cv'][episode]):.3f}"
+            text = f"t={t / hz:5.2f} s  {ACTION_NAMES[a]}  c_v={float(td['action_cv'][episode]):.3f}"
             frames.append(env.render(index=episode, text=text))
             td = env.step(td)
             nxt = td["next"]
@@ -320,5 +327,5 @@ def write_results(result: dict[str, Any], out_dir: str | os.PathLike, stem: str 
     return jpath, cpath
 
 
-__all__ = ["ACTION_NAMES", "Episodes", "TestSet", "evaluate_agent", "load_agent", "render_episode", "roc_auc",
+__all__ = ["Episodes", "decision_hz", "max_decisions", "TestSet", "evaluate_agent", "load_agent", "render_episode", "roc_auc",
            "suggest_cv_safe", "write_results"]

@@ -38,7 +38,6 @@ from torchrl.collectors import Collector
 from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import EGreedyModule
-from torchrl.objectives import HardUpdate
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
@@ -52,7 +51,14 @@ from rpf_torchrl.modules import (
     make_ensemble_value_module,
     make_thompson_actor,
 )
-from rpf_torchrl.objectives import EnsembleDQNLoss
+from rpf_torchrl.objectives import make_loss_and_updater
+
+#: What the replay buffer stores of each transition (the actors' Q-values and c_v are not kept).
+REPLAY_KEYS = (
+    "observation", "action_mask", "action",
+    ("next", "observation"), ("next", "action_mask"), ("next", "reward"),
+    ("next", "done"), ("next", "terminated"), ("next", "truncated"),
+)
 
 #: Offsets of the derived seeds from the run's seed (one place for every RNG of a run).
 SEED_OFFSETS = {"env": 0, "replay": 1, "member": 2}
@@ -114,22 +120,19 @@ def make_replay_buffer(cfg: Config, *, seed: int) -> BootstrapReplayBuffer:
     )
 
 
-def make_loss(net: EnsembleQNetwork, agent: AgentConfig) -> tuple[EnsembleDQNLoss, HardUpdate]:
-    """The member-aligned Double DQN loss and its hard target updater."""
-    loss = EnsembleDQNLoss(
-        make_ensemble_value_module(net, member_aligned=True),
+def make_learner(net: EnsembleQNetwork, agent: AgentConfig):
+    """The member-aligned Double DQN loss (with its TD(0) value estimator built eagerly, so that a
+    checkpoint loads into a fresh loss), its ``HardUpdate`` and Adam over the trainable weights."""
+    loss, updater, optim = make_loss_and_updater(
+        net,
         gamma=agent.gamma,
         delta=agent.huber_delta,
         double_dqn=agent.double_dqn,
+        target_update_interval=agent.target_update_interval,
+        lr=agent.lr,
     )
-    updater = HardUpdate(loss, value_network_update_interval=agent.target_update_interval)
-    return loss, updater
-
-
-def make_optimizer(loss: EnsembleDQNLoss, agent: AgentConfig) -> torch.optim.Adam:
-    """Adam over the trainable weights only (the priors are buffers and never reach it)."""
-    params = [p for p in loss.parameters() if p.requires_grad]
-    return torch.optim.Adam(params, lr=agent.lr, fused=True)
+    loss.make_value_estimator(gamma=agent.gamma)
+    return loss, updater, optim
 
 
 def resolve_run_dir(cfg: Config, run_dir: str | os.PathLike | None) -> Path:
@@ -180,8 +183,7 @@ class Trainer:
         self.net = make_network(acfg)
         self.actor, self.egreedy = make_actor(self.net, acfg)
         self.buffer = make_replay_buffer(cfg, seed=cfg.seed)
-        self.loss, self.updater = make_loss(self.net, acfg)
-        self.optim = make_optimizer(self.loss, acfg)
+        self.loss, self.updater, self.optim = make_learner(self.net, acfg)
         self.collector = Collector(
             self.env,
             self.actor,
@@ -189,6 +191,7 @@ class Trainer:
             total_frames=-1,
             exploration_type=ExplorationType.RANDOM,
             split_trajs=False,
+            auto_register_policy_transforms=False,
         )
         self.test_set = TestSet(cfg.env, cfg.evaluation)
         self.steps = 0
@@ -212,7 +215,9 @@ class Trainer:
             "optim": self.optim.state_dict(),
             "updater_counter": self.updater.counter,
             "actor": self.actor.state_dict(),
-            "env": self.env.state_dict(),
+            # TransformedEnv.state_dict() holds only the transforms: save the simulator's own state too
+            "env": self.env.base_env.state_dict(),
+            "env_transforms": self.env.transform.state_dict(),
             "carrier": self.collector._carrier.clone(),
             "counters": {"steps": self.steps, "updates": self.updates, "episodes": self.episodes},
             "wall_time": self.wall_time,
@@ -260,7 +265,8 @@ class Trainer:
         self.optim.load_state_dict(state["optim"])
         self.updater.counter = state["updater_counter"]
         self.actor.load_state_dict(state["actor"])
-        self.env.load_state_dict(state["env"])
+        self.env.base_env.load_state_dict(state["env"])
+        self.env.transform.load_state_dict(state["env_transforms"])
         self.collector._carrier.update(state["carrier"])
         self.buffer.loads(ckpt / "replay")
         c = state["counters"]
@@ -355,7 +361,7 @@ class Trainer:
             while self.steps < stop_at:
                 t0 = time.perf_counter()
                 data = next(collect).reshape(-1)
-                self.buffer.extend(data)
+                self.buffer.extend(data.select(*REPLAY_KEYS))
                 self._record_episodes(data)
                 n_new = data.numel()
                 prev = self.steps
@@ -396,13 +402,13 @@ def train(cfg: DictConfig | Config, run_dir: str | os.PathLike | None = None) ->
 
 
 __all__ = [
+    "REPLAY_KEYS",
     "SEED_OFFSETS",
     "Trainer",
     "make_actor",
     "make_env",
-    "make_loss",
+    "make_learner",
     "make_network",
-    "make_optimizer",
     "make_replay_buffer",
     "resolve_run_dir",
     "save_agent",

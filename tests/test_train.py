@@ -15,6 +15,7 @@ TINY = [
     "evaluation.num_episodes=6",
     "logger.progress_bar=false",
     "agent.target_update_interval=100",
+    "logger.log_interval=100",
 ]
 
 
