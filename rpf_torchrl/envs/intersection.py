@@ -342,6 +342,12 @@ class IntersectionEnv(EnvBase):
     def set_extra_state(self, state: dict) -> None:
         self._generator.set_state(state["rng_state"])
         self._phase = int(state["phase"])
+        self._sync_spec_mask()  # buffers are loaded before the extra state
+
+    def _sync_spec_mask(self) -> None:
+        spec_mask = self._buffers["legal_BA"].clone()
+        spec_mask[:, FALLBACK_ACTION] = False
+        self.action_spec.update_mask(spec_mask.reshape(*self.batch_size, N_ACTIONS + 1))
 
     # ------------------------------------------------------------------ public helpers
     @property
@@ -427,9 +433,7 @@ class IntersectionEnv(EnvBase):
             for k, v in new.items():
                 old = bf[k]
                 bf[k] = torch.where(rm.reshape(nb, *([1] * (old.dim() - 1))), v, old)
-        spec_mask = bf["legal_BA"].clone()
-        spec_mask[:, FALLBACK_ACTION] = False
-        self.action_spec.update_mask(spec_mask.reshape(*self.batch_size, N_ACTIONS + 1))
+        self._sync_spec_mask()
         return self._outputs(self._observation(), False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -393,6 +393,7 @@ def test_state_dict_round_trip_resumes_identically(random_legal):
     other.reset()
     other.load_state_dict(sd)
     assert torch.equal(cont(other, td_saved.clone()), ref)
+    assert torch.equal(other.action_spec.mask, env.action_spec.mask)
     assert "_extra_state" in sd and "pos_BV" in sd
 
 
