@@ -1,10 +1,11 @@
 """Replay: the bootstrapped shared-storage replay buffer and its member-aligned sampler."""
 
 from rpf_torchrl.data.bootstrap import (
+    BITS_KEY,
     MASK_KEY,
     BootstrapReplayBuffer,
     BootstrapSampler,
     make_bootstrap_replay_buffer,
 )
 
-__all__ = ["MASK_KEY", "BootstrapReplayBuffer", "BootstrapSampler", "make_bootstrap_replay_buffer"]
+__all__ = ["BITS_KEY", "MASK_KEY", "BootstrapReplayBuffer", "BootstrapSampler", "make_bootstrap_replay_buffer"]

@@ -6,8 +6,13 @@ from ``m_k``. As the paper notes, this can be done with negligibly more memory t
 :class:`BootstrapReplayBuffer` does exactly that:
 
 * **one** shared :class:`~torchrl.data.LazyTensorStorage` holds every transition once, together with
-  a ``bootstrap_mask`` ``[K]`` bool drawn ``~ Bernoulli(p_add)`` per member at :meth:`extend` time
-  (``mask[k]`` is "this transition is in ``m_k``"); the mask is the only memory beyond a plain buffer;
+  its ``bootstrap_mask`` ``[K]`` bool drawn ``~ Bernoulli(p_add)`` per member at :meth:`extend` time
+  (``mask[k]`` is "this transition is in ``m_k``"); the mask is the only memory beyond a plain buffer.
+  For ``K <= 63`` it is stored bit-packed in one integer per transition (key ``bootstrap_bits``:
+  int16 for K <= 15, i.e. 2 bytes for the paper's K = 10, small enough to stay in cache, which is what
+  makes sampling cheap); for larger ``K`` as the ``[K]`` bool itself (key ``bootstrap_mask``).
+  :meth:`~BootstrapReplayBuffer.get_bootstrap_mask` / :meth:`~BootstrapReplayBuffer.set_bootstrap_mask`
+  read and write it as ``[N, K]`` bool either way;
 * :class:`BootstrapSampler` (a TorchRL :class:`~torchrl.data.replay_buffers.Sampler`) returns a
   *member-aligned* index ``[K, M]`` whose row ``k`` is ``M`` i.i.d. uniform draws (with replacement)
   from member ``k``'s transitions, by vectorised rejection sampling — the cost does not depend on the
@@ -18,7 +23,8 @@ from ``m_k``. As the paper notes, this can be done with negligibly more memory t
 Keys read at :meth:`~BootstrapReplayBuffer.extend` (``[N]`` or any ``[*B]`` batch, flattened to
 ``[N]``): ``("next", "truncated")`` ``[*B, 1]`` bool and ``("next", "terminated")`` ``[*B, 1]`` bool
 (only with ``drop_truncated=True``; both optional); every other key is stored untouched.
-Keys written: ``bootstrap_mask`` ``[N, K]`` bool (storage), ``index`` (TorchRL's storage index).
+Keys written (storage): ``bootstrap_bits`` ``[N]`` int (or ``bootstrap_mask`` ``[N, K]`` bool for
+K > 63), ``index`` (TorchRL's storage index).
 :meth:`~BootstrapReplayBuffer.sample` returns a TensorDict of batch ``[K, M]`` with every stored key
 (e.g. ``observation`` ``[K, M, 27]``), ``bootstrap_mask`` ``[K, M, K]`` and ``index`` ``[K, M]``
 (int64 storage indices).
@@ -47,6 +53,8 @@ from torchrl.data.replay_buffers.storages import Storage
 __all__ = ["BootstrapSampler", "BootstrapReplayBuffer", "make_bootstrap_replay_buffer"]
 
 MASK_KEY = "bootstrap_mask"
+BITS_KEY = "bootstrap_bits"
+MAX_PACKED_MEMBERS = 63
 
 
 def _check_int(name: str, value, minimum: int) -> int:
@@ -73,8 +81,8 @@ def _new_generator(seed: int | None) -> torch.Generator:
 class BootstrapSampler(Sampler):
     """Member-aligned bootstrap sampler: row ``k`` of an ``[K, M]`` index is drawn from member ``k``'s subset.
 
-    Member ``k``'s subset is the set of filled storage slots ``i`` with ``storage[mask_key][i, k]``
-    True. :meth:`sample` uses rejection sampling, vectorised over members: draw ``C`` uniform
+    Member ``k``'s subset is the set of filled storage slots ``i`` whose mask has member ``k`` (bit
+    ``k`` of ``storage["bootstrap_bits"][i]``, or ``storage["bootstrap_mask"][i, k]`` for K > 63). :meth:`sample` uses rejection sampling, vectorised over members: draw ``C`` uniform
     candidate slots per member (``C`` fixed by ``batch_size`` and ``p_add`` only, see
     :meth:`candidates_per_member`), keep those in the member's subset, take the first ``M`` per row.
     Kept candidates of an i.i.d. uniform stream are i.i.d. uniform on the subset, so every row is
@@ -84,15 +92,15 @@ class BootstrapSampler(Sampler):
     if it is empty and otherwise completes the row exactly. No work grows with the storage size in
     the normal path: :attr:`last_num_candidates` reports the number of candidates drawn.
 
-    The sampler also owns the bootstrap masks' generator: :meth:`draw_masks` returns the ``[N, K]``
-    Bernoulli(``p_add``) masks for ``N`` new transitions (the replay buffer stores them). Its state is
-    part of :meth:`state_dict` / :meth:`dumps`.
+    The sampler also owns the bootstrap masks' generator and their storage format: :meth:`draw_masks`
+    returns the ``[N, K]`` Bernoulli(``p_add``) masks for ``N`` new transitions, :meth:`encode` /
+    :meth:`decode` convert them to / from what is stored under :attr:`storage_key`. The generator's
+    state is part of :meth:`state_dict` / :meth:`dumps`.
 
     Keyword Args:
         num_members (int): K, ensemble size (>= 1). Default 10 (paper, Table II).
         p_add (float): probability that a transition is added to each member's memory, in (0, 1].
             Default 0.5 (Table II). With 1 every mask is all True (the DQN baseline).
-        mask_key (NestedKey): storage key of the mask. Default ``"bootstrap_mask"``.
         mask_seed (int, optional): seed of the mask generator. ``None``: seeded from the OS.
         max_rounds (int): rejection rounds before the exact fallback. Default 8.
 
@@ -100,12 +108,13 @@ class BootstrapSampler(Sampler):
     >>> from torchrl.data import LazyTensorStorage
     >>> storage = LazyTensorStorage(100)
     >>> sampler = BootstrapSampler(num_members=3, p_add=0.5, mask_seed=0)
-    >>> storage.set(torch.arange(50), TensorDict(bootstrap_mask=sampler.draw_masks(50), batch_size=[50]))
+    >>> masks = sampler.draw_masks(50)
+    >>> storage.set(torch.arange(50), TensorDict({sampler.storage_key: sampler.encode(masks)}, batch_size=[50]))
     >>> sampler._rng = torch.Generator().manual_seed(0)
     >>> index, info = sampler.sample(storage, 8)
     >>> index.shape
     torch.Size([3, 8])
-    >>> bool(storage.get(index)["bootstrap_mask"].diagonal(dim1=0, dim2=2).all())  # row k in m_k
+    >>> bool(masks[index].diagonal(dim1=0, dim2=2).all())  # row k only from member k's transitions
     True
     """
 
@@ -114,13 +123,15 @@ class BootstrapSampler(Sampler):
         *,
         num_members: int = 10,
         p_add: float = 0.5,
-        mask_key: NestedKey = MASK_KEY,
         mask_seed: int | None = None,
         max_rounds: int = 8,
     ) -> None:
         self.num_members = _check_int("num_members", num_members, 1)
         self.p_add = _check_p_add(p_add)
-        self.mask_key = mask_key
+        self.packed = self.num_members <= MAX_PACKED_MEMBERS
+        self.storage_key = BITS_KEY if self.packed else MASK_KEY
+        K = self.num_members
+        self.bits_dtype = torch.int16 if K <= 15 else torch.int32 if K <= 31 else torch.int64
         self.max_rounds = _check_int("max_rounds", max_rounds, 1)
         self._mask_rng = _new_generator(mask_seed)
         self.last_num_candidates = 0
@@ -131,6 +142,34 @@ class BootstrapSampler(Sampler):
     def draw_masks(self, n: int) -> torch.Tensor:
         """``[n, K]`` bool, i.i.d. Bernoulli(``p_add``), from the sampler's own mask generator."""
         return torch.rand(n, self.num_members, generator=self._mask_rng) < self.p_add
+
+    def encode(self, mask: torch.Tensor) -> torch.Tensor:
+        """``[*N, K]`` bool → what is stored: ``[*N]`` packed ints (bit ``k`` = member ``k``), or the mask."""
+        if mask.shape[-1] != self.num_members or mask.dtype != torch.bool:
+            raise ValueError(f"expected a [..., {self.num_members}] bool mask, got {mask.dtype} {tuple(mask.shape)}")
+        if not self.packed:
+            return mask
+        weights = torch.ones((), dtype=torch.int64) << torch.arange(self.num_members)
+        return (mask.to(torch.int64) * weights).sum(-1).to(self.bits_dtype)
+
+    def decode(self, stored: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`encode`: ``[*N, K]`` bool."""
+        if not self.packed:
+            return stored
+        shifts = torch.arange(self.num_members, dtype=stored.dtype)
+        return ((stored.unsqueeze(-1) >> shifts) & 1).to(torch.bool)
+
+    def _hits(self, stored: torch.Tensor, cand: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
+        # [R, C] bool: is candidate slot cand[r, c] in member members[r]'s subset.
+        if self.packed:
+            return ((stored[cand] >> members.to(stored.dtype)) & 1).to(torch.bool)
+        return stored.view(-1)[cand * self.num_members + members]
+
+    def _member_column(self, stored: torch.Tensor, n: int, k: int) -> torch.Tensor:
+        # [n] bool, member k's subset over the filled storage: O(N), used by the exact fallback only.
+        if self.packed:
+            return ((stored[:n] >> k) & 1).to(torch.bool)
+        return stored[:n, k]
 
     # --------------------------------------------------------------- sampling
     def candidates_per_member(self, batch_size: int) -> int:
@@ -143,10 +182,9 @@ class BootstrapSampler(Sampler):
         p = self.p_add
         return int(math.ceil((batch_size + 4.0 * math.sqrt(batch_size * (1.0 - p))) / p))
 
-    @staticmethod
-    def _mask_tensor(storage: Storage, key: NestedKey) -> torch.Tensor:
-        # The full [capacity, K] mask tensor of a tensor storage (a view, no copy); only the rows of
-        # the candidates are ever read from it.
+    def _stored_masks(self, storage: Storage) -> torch.Tensor:
+        # The storage's full-capacity mask tensor (a view, no copy); only candidates' entries are read.
+        key = self.storage_key
         data = getattr(storage, "_storage", None)
         if not isinstance(data, TensorDictBase):
             raise TypeError(
@@ -156,37 +194,39 @@ class BootstrapSampler(Sampler):
             raise KeyError(
                 f"storage has no {key!r} entry: fill it through BootstrapReplayBuffer.extend, which draws the masks"
             )
-        return data.get(key)
+        stored = data.get(key)
+        if self.packed and stored.dtype != self.bits_dtype:
+            raise ValueError(f"stored {key!r} is {stored.dtype}, expected {self.bits_dtype} for K={self.num_members}")
+        if not self.packed and stored.shape[-1] != self.num_members:
+            raise ValueError(
+                f"stored {key!r} has {stored.shape[-1]} members but the sampler has num_members={self.num_members}"
+            )
+        return stored
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         n = len(storage)
         if n == 0:
             raise RuntimeError("Cannot sample from an empty BootstrapReplayBuffer.")
         K, M = self.num_members, int(batch_size)
-        mask = self._mask_tensor(storage, self.mask_key)
-        if mask.shape[-1] != K:
-            raise ValueError(
-                f"stored {self.mask_key!r} has {mask.shape[-1]} members but the sampler has num_members={K}"
-            )
-        mask_flat = mask.view(-1)  # [capacity * K]; slot i, member k at i*K + k
+        stored = self._stored_masks(storage)
         C = self.candidates_per_member(M)
         # Round 1, all members at once: C candidates per member, hits first (stable sort), keep M.
         cand = torch.randint(n, (K, C), generator=self._rng)
-        hit = mask_flat[cand * K + self._member_offsets(K)]
+        hit = self._hits(stored, cand, self._members(K))
         num_hits = hit.sum(1)
         self.last_num_candidates, self.last_num_rounds, self.last_used_fallback = K * C, 1, False
         if int(num_hits.min()) >= M:
             order = torch.sort(hit.logical_not().view(torch.uint8), dim=1, stable=True).indices[:, :M]
             return cand.gather(1, order), {}
-        return self._complete_rows(mask, mask_flat, n, M, C, cand, hit), {}
+        return self._complete_rows(stored, n, M, C, cand, hit), {}
 
-    def _member_offsets(self, K: int) -> torch.Tensor:
-        offsets = self.__dict__.get("_offsets")
-        if offsets is None or offsets.shape[0] != K:
-            offsets = self.__dict__["_offsets"] = torch.arange(K).unsqueeze(1)
-        return offsets
+    def _members(self, K: int) -> torch.Tensor:
+        members = self.__dict__.get("_members_cache")
+        if members is None or members.shape[0] != K:
+            members = self.__dict__["_members_cache"] = torch.arange(K).unsqueeze(1)
+        return members
 
-    def _complete_rows(self, mask, mask_flat, n, M, C, cand, hit) -> torch.Tensor:
+    def _complete_rows(self, stored, n, M, C, cand, hit) -> torch.Tensor:
         # Slow path (rare): rows with fewer than M hits keep their hits, in order, then get more rounds.
         K, g = self.num_members, self._rng
         index = torch.zeros(K, M, dtype=torch.long)
@@ -205,13 +245,13 @@ class BootstrapSampler(Sampler):
             if rows.numel() == 0:
                 return index
             cand = torch.randint(n, (rows.numel(), C), generator=g)
-            place(rows, cand, mask_flat[cand * K + rows.unsqueeze(1)])
+            place(rows, cand, self._hits(stored, cand, rows.unsqueeze(1)))
             self.last_num_candidates += rows.numel() * C
             self.last_num_rounds += 1
         rows = (filled < M).nonzero(as_tuple=True)[0]
         for k in rows.tolist():  # exact fallback: only a member with (almost) no transitions gets here
             self.last_used_fallback = True
-            members_k = mask[:n, k].nonzero(as_tuple=True)[0]
+            members_k = self._member_column(stored, n, k).nonzero(as_tuple=True)[0]
             if members_k.numel() == 0:
                 raise RuntimeError(
                     f"ensemble member {k} has no transitions in the replay buffer (size {n}, "
@@ -330,6 +370,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         self.terminated_key = terminated_key
         self.sample_keys = None if sample_keys is None else list(dict.fromkeys(sample_keys))
         sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed)
+        self._storage_mask_key = sampler.storage_key
         super().__init__(
             storage=storage if storage is not None else LazyTensorStorage(capacity),
             sampler=sampler,
@@ -338,36 +379,80 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             **kwargs,
         )
 
-    def _sample(self, batch_size: int) -> tuple[TensorDictBase, dict]:
-        # Lean path: one index_select per stored leaf on the flat [K*M] index, viewed as [K, M].
-        # TorchRL's generic path (advanced indexing of the whole TensorDict with a 2-D index, collate,
-        # ...) costs several times more; it is kept for the features the lean path does not handle.
+    def get_bootstrap_mask(self, index: torch.Tensor | None = None) -> torch.Tensor:
+        """Stored masks as bool: ``[len(self), K]`` (``index=None``) or ``[*index.shape, K]``."""
+        stored = self._sampler._stored_masks(self._storage)
+        return self._sampler.decode(stored[: len(self)] if index is None else stored[index])
+
+    def set_bootstrap_mask(self, index: torch.Tensor, mask: torch.Tensor) -> None:
+        """Overwrite the masks of stored transitions ``index`` with ``mask`` ``[*index.shape, K]`` bool."""
+        stored = self._sampler._stored_masks(self._storage)
+        stored[index] = self._sampler.encode(mask)
+
+    def _sample_key_selection(self) -> list | None:
+        if self.sample_keys is None:
+            return None
+        return [self._storage_mask_key if k == MASK_KEY else k for k in self.sample_keys]
+
+    def _decode_masks(self, data: TensorDictBase) -> TensorDictBase:
+        # member-aligned [K, M] packed ints -> bootstrap_mask [K, M, K] bool
+        if self._sampler.packed and BITS_KEY in data.keys():
+            data.set(MASK_KEY, self._sampler.decode(data.pop(BITS_KEY)))
+        return data
+
+    def _lean(self) -> bool:
+        # The lean sampling path handles the plain case: no transform, sample unit, pinned memory,
+        # prefetch, generation tracking or pending conditional updates; otherwise TorchRL's own path.
         transform = self._transform
-        if (
+        return not (
             self._sample_unit is not None
             or self._pin_memory
+            or self._prefetch
+            or self._sample_dependency is not None
             or (transform is not None and len(transform))
             or self._writer.tracks_generations
             or not isinstance(getattr(self._storage, "_storage", None), TensorDictBase)
-        ):
+        )
+
+    def sample(self, batch_size: int | None = None, return_info: bool = False, **kwargs):
+        """Member-aligned batch ``[K, batch_size]`` (default ``batch_size`` from the constructor).
+
+        Row ``k``: ``batch_size`` transitions drawn uniformly with replacement from member ``k``'s
+        memory. Returns every stored key (or ``sample_keys``) plus ``index`` ``[K, M]``; with
+        ``return_info=True`` also the info dict (``{"index": ...}``).
+        """
+        if kwargs or not self._lean():
+            return super().sample(batch_size, return_info=return_info, **kwargs)
+        if batch_size is None:
+            batch_size = self._batch_size
+        data, info = self._sample(batch_size)
+        data.set("index", info["index"])
+        return (data, info) if return_info else data
+
+    def _sample(self, batch_size: int) -> tuple[TensorDictBase, dict]:
+        # Lean path: one index_select per (selected) stored leaf on the flat [K*M] index, viewed as
+        # [K, M]. TorchRL's generic path (advanced indexing of the whole TensorDict with a 2-D index,
+        # collate, info handling) costs several times more; it is kept for the features above.
+        keys = self._sample_key_selection()
+        if not self._lean():
             data, info = super()._sample(batch_size)
-            if self.sample_keys is not None:
-                data = data.select(*self.sample_keys, "index", strict=False)
-            return data, info
+            if keys is not None:
+                data = data.select(*keys, "index", strict=False)
+            return self._decode_masks(data), info
         with self._replay_lock, self._write_lock:
             index, info = self._sampler.sample(self._storage, batch_size)
             info["index"] = index
             K, M = index.shape
             flat = index.reshape(-1)
             stored = self._storage._storage
-            if self.sample_keys is not None:
-                stored = stored.select(*self.sample_keys, strict=False)
+            if keys is not None:
+                stored = stored.select(*keys, strict=False)
             data = stored._fast_apply(
                 lambda x: x.index_select(0, flat).view(K, M, *x.shape[1:]),
                 batch_size=[K, M],
                 propagate_lock=False,
             )
-        return data, info
+        return self._decode_masks(data), info
 
     def _drop_timeouts(self, data: TensorDictBase) -> TensorDictBase:
         """Remove ``truncated & ~terminated`` rows, vectorised (one boolean index over the batch)."""
@@ -401,8 +486,9 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         n = data.shape[0]
         if n == 0:
             return torch.zeros(0, dtype=torch.long)
-        data = data.copy()  # shallow: our keys ("bootstrap_mask", "index") never land in the caller's td
-        data.set(self._sampler.mask_key, self._sampler.draw_masks(n))
+        # shallow copy: our keys never land in the caller's td; a mask from an earlier sample is dropped
+        data = data.exclude(MASK_KEY, BITS_KEY)
+        data.set(self._sampler.storage_key, self._sampler.encode(self._sampler.draw_masks(n)))
         return super().extend(data, update_priority=False)
 
     def add(self, data: TensorDictBase) -> int:

@@ -44,18 +44,23 @@ def stored_ids(rb) -> torch.Tensor:
 
 
 def stored_mask(rb) -> torch.Tensor:
-    return rb.storage._storage["bootstrap_mask"][: len(rb)]
+    return rb.get_bootstrap_mask()
 
 
-def test_sample_is_member_aligned_and_only_from_own_subset():
-    rb = BootstrapReplayBuffer(capacity=1000, num_members=5, p_add=0.5, batch_size=16, seed=0)
+@pytest.mark.parametrize("K", [5, 20, 70])  # int16 / int32 bit-packed masks, and bool masks for K > 63
+def test_sample_is_member_aligned_and_only_from_own_subset(K):
+    rb = BootstrapReplayBuffer(capacity=1000, num_members=K, p_add=0.5, batch_size=16, seed=0)
     rb.extend(transitions(300))
     mask = stored_mask(rb)
-    for _ in range(50):
+    assert mask.shape == (300, K) and mask.dtype == torch.bool
+    assert rb.storage._storage[rb.sampler.storage_key].dtype == {5: torch.int16, 20: torch.int32, 70: torch.bool}[K]
+    for _ in range(20):
         batch = rb.sample()
-        assert batch.batch_size == torch.Size([5, 16])
-        assert batch["index"].shape == (5, 16) and batch["index"].dtype == torch.int64
-        for k in range(5):
+        assert batch.batch_size == torch.Size([K, 16])
+        assert batch["index"].shape == (K, 16) and batch["index"].dtype == torch.int64
+        assert batch["bootstrap_mask"].shape == (K, 16, K)
+        assert "bootstrap_bits" not in batch.keys()
+        for k in range(K):
             assert mask[batch["index"][k], k].all()  # row k only from m_k
             assert batch["bootstrap_mask"][k, :, k].all()
         # the returned data are the stored transitions at those indices
@@ -228,7 +233,7 @@ def test_circular_overwrite_keeps_masks_aligned_with_transitions():
     start = 0
     for n in [30, 30, 17, 40]:  # wraps around twice
         index = rb.extend(transitions(n, start=start))
-        masks = rb.storage._storage["bootstrap_mask"][index]
+        masks = rb.get_bootstrap_mask(index)
         for i, m in zip(range(start, start + n), masks):
             mask_of_id[i] = m.clone()
         start += n
@@ -248,7 +253,9 @@ def test_circular_overwrite_keeps_masks_aligned_with_transitions():
 def test_error_when_a_member_has_no_transitions():
     rb = BootstrapReplayBuffer(capacity=100, num_members=3, p_add=0.5, batch_size=4, seed=11)
     rb.extend(transitions(50))
-    rb.storage._storage["bootstrap_mask"][:, 1] = False
+    mask = rb.get_bootstrap_mask()
+    mask[:, 1] = False
+    rb.set_bootstrap_mask(torch.arange(len(rb)), mask)
     with pytest.raises(RuntimeError, match="member 1 has no transitions"):
         rb.sample()
     empty = BootstrapReplayBuffer(capacity=10, num_members=2, seed=0)
@@ -259,9 +266,10 @@ def test_error_when_a_member_has_no_transitions():
 def test_rare_member_is_completed_exactly():
     rb = BootstrapReplayBuffer(capacity=1000, num_members=2, p_add=0.5, batch_size=8, seed=12)
     rb.extend(transitions(1000))
-    mask = rb.storage._storage["bootstrap_mask"]
+    mask = rb.get_bootstrap_mask()
     mask[:, 0] = False
     mask[[17, 523], 0] = True  # member 0 has only two transitions
+    rb.set_bootstrap_mask(torch.arange(len(rb)), mask)
     batch = rb.sample()
     assert set(batch["index"][0].tolist()) <= {17, 523}
     assert mask[batch["index"][1], 1].all()
@@ -317,3 +325,43 @@ def test_sampler_state_mismatch_is_an_error():
     b = BootstrapSampler(num_members=4, p_add=0.5)
     with pytest.raises(ValueError, match="num_members=3"):
         b.load_state_dict(a.state_dict())
+
+
+def test_lean_sampling_path_equals_torchrl_generic_path():
+    a = BootstrapReplayBuffer(capacity=200, num_members=3, batch_size=8, seed=14)
+    b = BootstrapReplayBuffer(capacity=200, num_members=3, batch_size=8, seed=14)
+    b._lean = lambda: False  # force TorchRL's own ReplayBuffer.sample path
+    for rb in (a, b):
+        rb.extend(transitions(150))
+    for _ in range(3):
+        x, y = a.sample(), b.sample()
+        assert x.batch_size == y.batch_size == torch.Size([3, 8])
+        assert set(x.keys(True, True)) == set(y.keys(True, True))
+        assert (x == y).all()
+    x, info = a.sample(return_info=True)
+    assert torch.equal(info["index"], x["index"])
+
+
+def test_mask_encoding_round_trip_and_set_get():
+    for K in [1, 10, 15, 16, 31, 32, 63, 64]:
+        sampler = BootstrapSampler(num_members=K, p_add=0.5, mask_seed=K)
+        mask = sampler.draw_masks(100)
+        mask[0] = True  # all bits set: the largest packed value
+        assert torch.equal(sampler.decode(sampler.encode(mask)), mask), K
+    rb = BootstrapReplayBuffer(capacity=20, num_members=10, seed=15)
+    rb.extend(transitions(20))
+    new = torch.zeros(3, 10, dtype=torch.bool)
+    new[:, 4] = True
+    rb.set_bootstrap_mask(torch.tensor([2, 5, 7]), new)
+    assert torch.equal(rb.get_bootstrap_mask(torch.tensor([2, 5, 7])), new)
+    with pytest.raises(ValueError, match="bool mask"):
+        rb.set_bootstrap_mask(torch.tensor([0]), torch.ones(1, 9, dtype=torch.bool))
+
+
+def test_a_sampled_batch_can_be_stored_again_with_fresh_masks():
+    rb = BootstrapReplayBuffer(capacity=100, num_members=3, batch_size=4, seed=16)
+    rb.extend(transitions(20))
+    batch = rb.sample()[0]  # member 0's row, with its bootstrap_mask [4, 3] and index
+    index = rb.extend(batch)
+    assert index.shape == (4,) and len(rb) == 24
+    assert "bootstrap_mask" not in rb.storage._storage.keys()  # K <= 63: only the packed entry

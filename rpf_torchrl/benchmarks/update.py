@@ -1,0 +1,196 @@
+"""Benchmark of one ensemble update, against its peers, all measured in the same run.
+
+Figures (each an update = sample a member-aligned batch from a replay buffer, loss, backward, Adam step,
+target-updater step):
+
+* ``batched K``   one K-member update, all members in one batched computation ([K, M] batch);
+* ``loop K×1``    the same work as a Python loop over K separate K=1 networks, each with its own
+                  loss and optimiser (peer of ``batched K``; target: batched ≥ 4× faster);
+* ``single K=1``  one K=1 update (peer of ``batched K``; target: ``batched K`` ≤ 2× it);
+* ``sample``      sampling alone, [K, M] from a full buffer of ``--capacity`` transitions (peer:
+                  ``batched K``; target: < 10 % of it).
+
+All buffers are full, hold ``--capacity`` synthetic transitions with the env's keys, and return only the
+keys the loss reads (``sample_keys=loss.in_keys``).
+
+The measurements are interleaved (one repeat of each figure in turn), so that load from other processes
+on a shared machine hits every figure alike; the median of the repeats is reported.
+
+Run: ``python -m rpf_torchrl.benchmarks.update`` (or ``scripts/bench.py update``); ``--help`` for options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from typing import Callable, Sequence
+
+import torch
+from tensordict import TensorDict
+
+from rpf_torchrl.data import BootstrapReplayBuffer
+from rpf_torchrl.modules import EnsembleQNetwork
+from rpf_torchrl.objectives import make_loss_and_updater
+
+OBS_DIM, N_ACTIONS = 27, 6
+
+
+def synthetic_transitions(n: int, *, generator: torch.Generator) -> TensorDict:
+    """``n`` random transitions with the env's keys and shapes (observations in [-1, 1])."""
+    g = generator
+
+    def obs():
+        return torch.rand(n, OBS_DIM, generator=g) * 2 - 1
+
+    def flag(p=0.0):
+        return torch.rand(n, 1, generator=g) < p
+
+    terminated = flag(0.02)
+    return TensorDict(
+        {
+            "observation": obs(),
+            "action_mask": torch.rand(n, N_ACTIONS, generator=g) < 0.8,
+            "action": torch.randint(N_ACTIONS, (n,), generator=g),
+            "collision": flag(),
+            "goal_reached": flag(),
+            "ensemble_index": torch.randint(10, (n,), generator=g),
+            ("collector", "traj_ids"): torch.randint(1000, (n,), generator=g),
+            ("next", "observation"): obs(),
+            ("next", "action_mask"): torch.rand(n, N_ACTIONS, generator=g) < 0.8,
+            ("next", "reward"): torch.randn(n, 1, generator=g) * 0.1,
+            ("next", "done"): terminated.clone(),
+            ("next", "terminated"): terminated,
+            ("next", "truncated"): flag(),
+            ("next", "collision"): flag(),
+            ("next", "goal_reached"): flag(),
+        },
+        batch_size=[n],
+    )
+
+
+def fill(rb: BootstrapReplayBuffer, n: int, *, seed: int, chunk: int = 100_000) -> None:
+    g = torch.Generator().manual_seed(seed)
+    done = 0
+    while done < n:
+        m = min(chunk, n - done)
+        rb.extend(synthetic_transitions(m, generator=g))
+        done += m
+
+
+class _Agent:
+    """A network + loss + target updater + Adam + the buffer it samples from."""
+
+    def __init__(self, num_members: int, rb: BootstrapReplayBuffer, *, lr: float, interval: int) -> None:
+        self.net = EnsembleQNetwork(num_members=num_members)
+        self.loss, self.updater, self.optim = make_loss_and_updater(self.net, lr=lr, target_update_interval=interval)
+        self.rb = rb
+
+    def update(self) -> None:
+        batch = self.rb.sample()
+        out = self.loss(batch)
+        self.optim.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        self.optim.step()
+        self.updater.step()
+
+
+def _time(fn: Callable[[], object]) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def run(
+    *,
+    num_members: int = 10,
+    batch_size: int = 32,
+    capacity: int = 500_000,
+    repeats: int = 200,
+    warmup: int = 20,
+    threads: int | None = None,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    """Measure the four figures; returns ``{name: {"median_s", "min_s"}}`` and prints a table."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    K, M = num_members, batch_size
+
+    t0 = time.perf_counter()
+    big = BootstrapReplayBuffer(capacity=capacity, num_members=K, p_add=0.5, batch_size=M, seed=seed)
+    fill(big, capacity, seed=seed)
+    # K=1 buffer of the same size for the single update and the loop (shared by the loop's members:
+    # sampling from one buffer per member would cost the same).
+    small = BootstrapReplayBuffer(capacity=capacity, num_members=1, p_add=0.5, batch_size=M, seed=seed + 1)
+    fill(small, capacity, seed=seed + 1)
+    fill_s = time.perf_counter() - t0
+
+    interval = 20_000
+    batched = _Agent(K, big, lr=5e-4, interval=interval)
+    # sample only what the loss reads (everything stays stored)
+    big.sample_keys = small.sample_keys = list(batched.loss.in_keys)
+    loop = [_Agent(1, small, lr=5e-4, interval=interval) for _ in range(K)]
+    single = _Agent(1, small, lr=5e-4, interval=interval)
+
+    def loop_update():
+        for agent in loop:
+            agent.update()
+
+    figures: dict[str, Callable[[], object]] = {
+        f"batched K={K}": batched.update,
+        f"loop {K}×(K=1)": loop_update,
+        "single K=1": single.update,
+        f"sample [{K},{M}] from {len(big):,}": big.sample,
+    }
+    for fn in figures.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in figures}
+    for _ in range(repeats):
+        for name, fn in figures.items():
+            times[name].append(_time(fn))
+    stats = {name: {"median_s": statistics.median(v), "min_s": min(v)} for name, v in times.items()}
+
+    names = list(figures)
+    b, lp, s1, smp = (stats[n]["median_s"] for n in names)
+    rows = [
+        (names[0], stats[names[0]], "", ""),
+        (names[1], stats[names[1]], f"batched is {lp / b:.1f}× faster", "target ≥ 4×: " + ("ok" if lp / b >= 4 else "MISSED")),
+        (names[2], stats[names[2]], f"batched costs {b / s1:.2f}× it", "target ≤ 2×: " + ("ok" if b / s1 <= 2 else "MISSED")),
+        (names[3], stats[names[3]], f"{100 * smp / b:.1f}% of a batched update", "target < 10%: " + ("ok" if smp / b < 0.10 else "MISSED")),
+    ]
+    print(
+        f"update benchmark: K={K}, M={M}, torch {torch.__version__}, threads={torch.get_num_threads()}, "
+        f"repeats={repeats} (interleaved, median; min in brackets), buffers filled in {fill_s:.1f}s"
+    )
+    width = max(len(r[0]) for r in rows)
+    for name, st, ratio, target in rows:
+        print(f"  {name:<{width}}  {st['median_s'] * 1e3:8.3f} ms  [{st['min_s'] * 1e3:7.3f}]  {ratio:<28} {target}")
+    return stats
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench.py update", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--members", type=int, default=10, help="K (default 10)")
+    parser.add_argument("--batch-size", type=int, default=32, help="M per member (default 32)")
+    parser.add_argument("--capacity", type=int, default=500_000, help="size of the full K-member buffer")
+    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's, = cores)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    run(
+        num_members=args.members,
+        batch_size=args.batch_size,
+        capacity=args.capacity,
+        repeats=args.repeats,
+        warmup=args.warmup,
+        threads=args.threads,
+        seed=args.seed,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
