@@ -160,6 +160,8 @@ class EnsembleDQNLoss(LossModule):
         self._in_keys = None
         self.convert_to_functional(value_network, "value_network", create_target_params=self.delay_value)
         self.value_network_in_keys = list(value_network.in_keys)
+        # Built eagerly (DQNLoss builds it lazily), so that state_dict() has the same keys on a fresh loss.
+        self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
 
     # ------------------------------------------------------------------ keys
     def _forward_value_estimator_keys(self, **kwargs) -> None:

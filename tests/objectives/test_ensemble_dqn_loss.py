@@ -294,3 +294,20 @@ def test_make_optimizer_uses_fused_adam_when_available():
     assert isinstance(optim, torch.optim.Adam)
     assert optim.param_groups[0]["lr"] == 1e-3
     assert optim.defaults["fused"] in (True, False)
+
+
+def test_loss_state_dict_round_trip_into_a_fresh_loss():
+    K = 2
+    net = EnsembleQNetwork(num_members=K)
+    loss_fn, updater, optim = make_loss_and_updater(net, target_update_interval=1000)
+    for step in range(3):
+        out = loss_fn(batch(K, 8, seed=step))
+        optim.zero_grad()
+        out["loss"].backward()
+        optim.step()
+        updater.step()
+    fresh = EnsembleDQNLoss(EnsembleQNetwork(num_members=K))
+    fresh.load_state_dict(loss_fn.state_dict())
+    data = batch(K, 8, seed=99)
+    torch.testing.assert_close(fresh(data)["loss"], loss_fn(data)["loss"])
+    assert not _target_equals_online(fresh)  # the target copy was restored, not re-cloned
