@@ -214,6 +214,8 @@ def decision_step(
     H = torch.cat([P, torch.stack(vel_l, 1), torch.stack(acc_l, 1)], 2)
     Hk = H.gather(1, k.unsqueeze(2).expand(B, 1, 3 * V)).squeeze(1)
     pos_f, vel_f, acc_f = Hk.split(V, 1)
+    vel_f = vel_f.contiguous()  # contiguous state (stable strides: no torch.compile recompiles)
+    acc_f = acc_f.contiguous()
     reward = torch.where(live, (goal.to(pos.dtype) - coll.to(pos.dtype)) - jerk_pen, zero_t[:, :1])
     # stopping vehicles count the time they stand at their stop line (once per decision)
     gsf = pos_f - sp0
