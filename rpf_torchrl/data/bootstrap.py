@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
@@ -162,8 +162,23 @@ class BootstrapSampler(Sampler):
     def _hits(self, stored: torch.Tensor, cand: torch.Tensor, members: torch.Tensor) -> torch.Tensor:
         # [R, C] bool: is candidate slot cand[r, c] in member members[r]'s subset.
         if self.packed:
-            return ((stored[cand] >> members.to(stored.dtype)) & 1).to(torch.bool)
+            bit = torch.ones((), dtype=stored.dtype) << members.to(stored.dtype)
+            return (stored[cand] & bit).to(torch.bool)
         return stored.view(-1)[cand * self.num_members + members]
+
+    def _all_member_hits(self, stored: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+        # _hits for rows = all members in order, with the per-member bit / offset tensor cached.
+        K = self.num_members
+        cache = self.__dict__.get("_member_cache")
+        if cache is None or cache[0] != stored.dtype:
+            if self.packed:
+                lookup = torch.ones((), dtype=stored.dtype) << torch.arange(K, dtype=stored.dtype).unsqueeze(1)
+            else:
+                lookup = torch.arange(K).unsqueeze(1)
+            cache = self.__dict__["_member_cache"] = (stored.dtype, lookup)
+        if self.packed:
+            return (stored[cand] & cache[1]).to(torch.bool)
+        return stored.view(-1)[cand * K + cache[1]]
 
     def _member_column(self, stored: torch.Tensor, n: int, k: int) -> torch.Tensor:
         # [n] bool, member k's subset over the filled storage: O(N), used by the exact fallback only.
@@ -190,11 +205,11 @@ class BootstrapSampler(Sampler):
             raise TypeError(
                 f"BootstrapSampler needs a TensorDict tensor storage (e.g. LazyTensorStorage), got {type(storage).__name__}"
             )
-        if key not in data.keys(include_nested=True):
+        stored = data.get(key, None)
+        if stored is None:
             raise KeyError(
                 f"storage has no {key!r} entry: fill it through BootstrapReplayBuffer.extend, which draws the masks"
             )
-        stored = data.get(key)
         if self.packed and stored.dtype != self.bits_dtype:
             raise ValueError(f"stored {key!r} is {stored.dtype}, expected {self.bits_dtype} for K={self.num_members}")
         if not self.packed and stored.shape[-1] != self.num_members:
@@ -212,19 +227,12 @@ class BootstrapSampler(Sampler):
         C = self.candidates_per_member(M)
         # Round 1, all members at once: C candidates per member, hits first (stable sort), keep M.
         cand = torch.randint(n, (K, C), generator=self._rng)
-        hit = self._hits(stored, cand, self._members(K))
-        num_hits = hit.sum(1)
+        hit = self._all_member_hits(stored, cand)
         self.last_num_candidates, self.last_num_rounds, self.last_used_fallback = K * C, 1, False
-        if int(num_hits.min()) >= M:
-            order = torch.sort(hit.logical_not().view(torch.uint8), dim=1, stable=True).indices[:, :M]
+        if int(hit.sum(1).min()) >= M:
+            order = torch.sort(hit.view(torch.uint8), dim=1, descending=True, stable=True).indices[:, :M]
             return cand.gather(1, order), {}
         return self._complete_rows(stored, n, M, C, cand, hit), {}
-
-    def _members(self, K: int) -> torch.Tensor:
-        members = self.__dict__.get("_members_cache")
-        if members is None or members.shape[0] != K:
-            members = self.__dict__["_members_cache"] = torch.arange(K).unsqueeze(1)
-        return members
 
     def _complete_rows(self, stored, n, M, C, cand, hit) -> torch.Tensor:
         # Slow path (rare): rows with fewer than M hits keep their hits, in order, then get more rounds.
@@ -423,35 +431,46 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         """
         if kwargs or not self._lean():
             return super().sample(batch_size, return_info=return_info, **kwargs)
-        if batch_size is None:
-            batch_size = self._batch_size
-        data, info = self._sample(batch_size)
-        data.set("index", info["index"])
+        data, info = self._lean_sample(self._batch_size if batch_size is None else batch_size)
         return (data, info) if return_info else data
 
     def _sample(self, batch_size: int) -> tuple[TensorDictBase, dict]:
-        # Lean path: one index_select per (selected) stored leaf on the flat [K*M] index, viewed as
-        # [K, M]. TorchRL's generic path (advanced indexing of the whole TensorDict with a 2-D index,
-        # collate, info handling) costs several times more; it is kept for the features above.
+        # Called by TorchRL's ReplayBuffer.sample (the generic path) only.
+        if self._lean():
+            return self._lean_sample(batch_size)
         keys = self._sample_key_selection()
-        if not self._lean():
-            data, info = super()._sample(batch_size)
-            if keys is not None:
-                data = data.select(*keys, "index", strict=False)
-            return self._decode_masks(data), info
+        data, info = super()._sample(batch_size)
+        if keys is not None:
+            data = data.select(*keys, "index", strict=False)
+        return self._decode_masks(data), info
+
+    def _lean_sample(self, batch_size: int) -> tuple[TensorDictBase, dict]:
+        # Lean path: one index_select per (selected) stored leaf on the flat [K*M] index, viewed as
+        # [K, M], assembled into a TensorDict directly. TorchRL's generic path (advanced indexing of
+        # the whole TensorDict with a 2-D index, collate, info handling) costs several times more;
+        # it is kept for the features _lean() excludes.
         with self._replay_lock, self._write_lock:
             index, info = self._sampler.sample(self._storage, batch_size)
             info["index"] = index
             K, M = index.shape
             flat = index.reshape(-1)
             stored = self._storage._storage
-            if keys is not None:
-                stored = stored.select(*keys, strict=False)
-            data = stored._fast_apply(
-                lambda x: x.index_select(0, flat).view(K, M, *x.shape[1:]),
-                batch_size=[K, M],
-                propagate_lock=False,
-            )
+            keys = self._sample_key_selection()
+            if keys is None:
+                leaves = list(stored.items(include_nested=True, leaves_only=True))
+            else:
+                leaves = [(key, stored.get(key, None)) for key in keys]
+            tree: dict = {}
+            for key, value in leaves:
+                if value is None:
+                    continue
+                key = (key,) if isinstance(key, str) else key
+                node = tree
+                for part in key[:-1]:
+                    node = node.setdefault(part, {})
+                node[key[-1]] = value.index_select(0, flat).view(K, M, *value.shape[1:])
+        tree["index"] = index
+        data = _tensordict_from_tree(tree, torch.Size([K, M]), stored.device)
         return self._decode_masks(data), info
 
     def _drop_timeouts(self, data: TensorDictBase) -> TensorDictBase:
@@ -501,6 +520,15 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             f"{type(self).__name__}(size={len(self)}, capacity={self.capacity}, num_members={self.num_members}, "
             f"p_add={self.p_add}, batch_size={self.batch_size}, drop_truncated={self.drop_truncated})"
         )
+
+
+def _tensordict_from_tree(tree: dict, batch_size: torch.Size, device) -> TensorDictBase:
+    # Nested dict of already-shaped tensors -> TensorDict, without re-validating every leaf
+    # (TensorDict._new_unsafe; the public constructor re-checks shapes and costs ~3x more here).
+    source = {
+        k: _tensordict_from_tree(v, batch_size, device) if isinstance(v, dict) else v for k, v in tree.items()
+    }
+    return TensorDict._new_unsafe(source=source, batch_size=batch_size, device=device)
 
 
 def make_bootstrap_replay_buffer(
