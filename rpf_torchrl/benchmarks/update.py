@@ -7,6 +7,7 @@ target-updater step):
 * ``loop K×1``    the same work as a Python loop over K separate K=1 networks, each with its own
                   loss and optimiser (peer of ``batched K``; target: batched ≥ 4× faster);
 * ``single K=1``  one K=1 update (peer of ``batched K``; target: ``batched K`` ≤ 2× it);
+* ``DQN``         for information, the DQN baseline's update (K=1, no prior, p_add=1);
 * ``sample``      sampling alone, [K, M] from a full buffer of ``--capacity`` transitions (peer:
                   ``batched K``; target: < 10 % of it).
 
@@ -81,9 +82,13 @@ def fill(rb: BootstrapReplayBuffer, n: int, *, seed: int, chunk: int = 100_000) 
 class _Agent:
     """A network + loss + target updater + Adam + the buffer it samples from."""
 
-    def __init__(self, num_members: int, rb: BootstrapReplayBuffer, *, lr: float, interval: int) -> None:
-        self.net = EnsembleQNetwork(num_members=num_members)
-        self.loss, self.updater, self.optim = make_loss_and_updater(self.net, lr=lr, target_update_interval=interval)
+    def __init__(
+        self, num_members: int, rb: BootstrapReplayBuffer, *, lr: float, interval: int, prior_scale: float = 1.0
+    ) -> None:
+        self.net = EnsembleQNetwork(num_members=num_members, prior_scale=prior_scale)
+        self.loss, self.updater, self.optim = make_loss_and_updater(
+            self.net, lr=lr, target_update_interval=interval
+        )
         self.rb = rb
 
     def update(self) -> None:
@@ -132,6 +137,11 @@ def run(
     big.sample_keys = small.sample_keys = list(batched.loss.in_keys)
     loop = [_Agent(1, small, lr=5e-4, interval=interval) for _ in range(K)]
     single = _Agent(1, small, lr=5e-4, interval=interval)
+    # informational: the DQN baseline's update (K=1, no prior, p_add=1)
+    dqn_rb = BootstrapReplayBuffer(capacity=capacity, num_members=1, p_add=1.0, batch_size=M, seed=seed + 2)
+    fill(dqn_rb, capacity, seed=seed + 2)
+    dqn = _Agent(1, dqn_rb, lr=5e-4, interval=interval, prior_scale=0.0)
+    dqn_rb.sample_keys = list(batched.loss.in_keys)
 
     def loop_update():
         for agent in loop:
@@ -142,6 +152,7 @@ def run(
         f"loop {K}×(K=1)": loop_update,
         "single K=1": single.update,
         f"sample [{K},{M}] from {len(big):,}": big.sample,
+        "DQN baseline (K=1, β=0)": dqn.update,
     }
     for fn in figures.values():
         for _ in range(warmup):
@@ -153,12 +164,18 @@ def run(
     stats = {name: {"median_s": statistics.median(v), "min_s": min(v)} for name, v in times.items()}
 
     names = list(figures)
-    b, lp, s1, smp = (stats[n]["median_s"] for n in names)
+    b, lp, s1, smp, _ = (stats[n]["median_s"] for n in names)
+    dqn_s = stats[names[4]]["median_s"]
+
+    def verdict(target: str, ok: bool) -> str:
+        return f"target {target}: " + ("ok" if ok else "MISSED")
+
     rows = [
         (names[0], stats[names[0]], "", ""),
-        (names[1], stats[names[1]], f"batched is {lp / b:.1f}× faster", "target ≥ 4×: " + ("ok" if lp / b >= 4 else "MISSED")),
-        (names[2], stats[names[2]], f"batched costs {b / s1:.2f}× it", "target ≤ 2×: " + ("ok" if b / s1 <= 2 else "MISSED")),
-        (names[3], stats[names[3]], f"{100 * smp / b:.1f}% of a batched update", "target < 10%: " + ("ok" if smp / b < 0.10 else "MISSED")),
+        (names[1], stats[names[1]], f"batched is {lp / b:.1f}× faster", verdict("≥ 4×", lp / b >= 4)),
+        (names[2], stats[names[2]], f"batched costs {b / s1:.2f}× it", verdict("≤ 2×", b / s1 <= 2)),
+        (names[3], stats[names[3]], f"{100 * smp / b:.1f}% of a batched update", verdict("< 10%", smp / b < 0.10)),
+        (names[4], stats[names[4]], f"batched costs {b / dqn_s:.2f}× it", "(information)"),
     ]
     print(
         f"update benchmark: K={K}, M={M}, torch {torch.__version__}, threads={torch.get_num_threads()}, "
@@ -166,7 +183,8 @@ def run(
     )
     width = max(len(r[0]) for r in rows)
     for name, st, ratio, target in rows:
-        print(f"  {name:<{width}}  {st['median_s'] * 1e3:8.3f} ms  [{st['min_s'] * 1e3:7.3f}]  {ratio:<28} {target}")
+        median_ms, min_ms = st["median_s"] * 1e3, st["min_s"] * 1e3
+        print(f"  {name:<{width}}  {median_ms:8.3f} ms  [{min_ms:7.3f}]  {ratio:<28} {target}")
     return stats
 
 

@@ -18,7 +18,8 @@ from ``m_k``. As the paper notes, this can be done with negligibly more memory t
   from member ``k``'s transitions, by vectorised rejection sampling — the cost does not depend on the
   number of stored transitions;
 * the last transition of an episode that ended by the time limit (``("next", "truncated")`` True and
-  ``("next", "terminated")`` False) is not stored (paper Sect. III-G), see :meth:`BootstrapReplayBuffer.extend`.
+  ``("next", "terminated")`` False) is not stored (paper Sect. III-G), see
+  :meth:`BootstrapReplayBuffer.extend`.
 
 Keys read at :meth:`~BootstrapReplayBuffer.extend` (``[N]`` or any ``[*B]`` batch, flattened to
 ``[N]``): ``("next", "truncated")`` ``[*B, 1]`` bool and ``("next", "terminated")`` ``[*B, 1]`` bool
@@ -82,8 +83,9 @@ class BootstrapSampler(Sampler):
     """Member-aligned bootstrap sampler: row ``k`` of an ``[K, M]`` index is drawn from member ``k``'s subset.
 
     Member ``k``'s subset is the set of filled storage slots ``i`` whose mask has member ``k`` (bit
-    ``k`` of ``storage["bootstrap_bits"][i]``, or ``storage["bootstrap_mask"][i, k]`` for K > 63). :meth:`sample` uses rejection sampling, vectorised over members: draw ``C`` uniform
-    candidate slots per member (``C`` fixed by ``batch_size`` and ``p_add`` only, see
+    ``k`` of ``storage["bootstrap_bits"][i]``, or ``storage["bootstrap_mask"][i, k]`` for K > 63).
+    :meth:`sample` uses rejection sampling, vectorised over members: draw ``C`` uniform candidate
+    slots per member (``C`` fixed by ``batch_size`` and ``p_add`` only, see
     :meth:`candidates_per_member`), keep those in the member's subset, take the first ``M`` per row.
     Kept candidates of an i.i.d. uniform stream are i.i.d. uniform on the subset, so every row is
     ``M`` uniform draws with replacement from ``m_k``. Rows still short (rare: ``C`` is ``M/p_add``

@@ -361,8 +361,11 @@ def make_loss_and_updater(
     ``interval + 1`` calls; this factory passes ``target_update_interval - 1`` so the copy happens
     every ``target_update_interval`` updates exactly.
     """
-    if isinstance(target_update_interval, bool) or not isinstance(target_update_interval, int) or target_update_interval < 1:
+    interval = target_update_interval
+    if isinstance(interval, bool) or not isinstance(interval, int) or interval < 1:
         raise ValueError(f"target_update_interval must be an int >= 1, got {target_update_interval!r}")
-    loss = make_ensemble_dqn_loss(net, gamma=gamma, delta=delta, double_dqn=double_dqn, use_action_mask=use_action_mask)
+    loss = make_ensemble_dqn_loss(
+        net, gamma=gamma, delta=delta, double_dqn=double_dqn, use_action_mask=use_action_mask
+    )
     updater = HardUpdate(loss, value_network_update_interval=target_update_interval - 1)
     return loss, updater, make_optimizer(loss, lr=lr)
