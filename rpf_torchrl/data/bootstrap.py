@@ -168,19 +168,14 @@ class BootstrapSampler(Sampler):
             return (stored[cand] & bit).to(torch.bool)
         return stored.view(-1)[cand * self.num_members + members]
 
-    def _all_member_hits(self, stored: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
-        # _hits for rows = all members in order, with the per-member bit / offset tensor cached.
-        K = self.num_members
-        cache = self.__dict__.get("_member_cache")
-        if cache is None or cache[0] != stored.dtype:
-            if self.packed:
-                lookup = torch.ones((), dtype=stored.dtype) << torch.arange(K, dtype=stored.dtype).unsqueeze(1)
-            else:
-                lookup = torch.arange(K).unsqueeze(1)
-            cache = self.__dict__["_member_cache"] = (stored.dtype, lookup)
-        if self.packed:
-            return (stored[cand] & cache[1]).to(torch.bool)
-        return stored.view(-1)[cand * K + cache[1]]
+    def _member_bits(self, dtype: torch.dtype) -> torch.Tensor:
+        # [K, 1]: member k's bit (1 << k), cached.
+        cache = self.__dict__.get("_member_bits_cache")
+        if cache is None or cache.dtype != dtype:
+            K = self.num_members
+            cache = torch.ones((), dtype=dtype) << torch.arange(K, dtype=dtype).unsqueeze(1)
+            self.__dict__["_member_bits_cache"] = cache
+        return cache
 
     def _member_column(self, stored: torch.Tensor, n: int, k: int) -> torch.Tensor:
         # [n] bool, member k's subset over the filled storage: O(N), used by the exact fallback only.
@@ -229,11 +224,20 @@ class BootstrapSampler(Sampler):
         C = self.candidates_per_member(M)
         # Round 1, all members at once: C candidates per member, hits first (stable sort), keep M.
         cand = torch.randint(n, (K, C), generator=self._rng)
-        hit = self._all_member_hits(stored, cand)
         self.last_num_candidates, self.last_num_rounds, self.last_used_fallback = K * C, 1, False
-        if int(hit.sum(1).min()) >= M:
-            order = torch.sort(hit.view(torch.uint8), dim=1, descending=True, stable=True).indices[:, :M]
-            return cand.gather(1, order), {}
+        if self.packed:
+            # hit value: member k's bit (> 0) or 0; a stable descending sort puts a row's hits first, in
+            # draw order, and the row has >= M hits iff its M-th sorted value is non-zero.
+            hit_bits = stored[cand] & self._member_bits(stored.dtype)
+            values, order = torch.sort(hit_bits, dim=1, descending=True, stable=True)
+            if int(values[:, M - 1].min()) > 0:
+                return cand.gather(1, order[:, :M]), {}
+            hit = hit_bits.to(torch.bool)
+        else:
+            hit = self._hits(stored, cand, torch.arange(K).unsqueeze(1))
+            if int(hit.sum(1).min()) >= M:
+                order = torch.sort(hit.view(torch.uint8), dim=1, descending=True, stable=True).indices[:, :M]
+                return cand.gather(1, order), {}
         return self._complete_rows(stored, n, M, C, cand, hit), {}
 
     def _complete_rows(self, stored, n, M, C, cand, hit) -> torch.Tensor:
