@@ -20,7 +20,7 @@ setup: $(STAMP)
 # The README's main job: a short training run plus evaluation, on the defaults.
 train: setup
 	$(PY) scripts/train.py experiment=quick
-	$(PY) scripts/evaluate.py --latest outputs/quick
+	$(PY) scripts/evaluate.py outputs/quick/rpf_seed0
 
 test: setup
 	$(PY) -m pytest -q -n $(JOBS)
