@@ -60,6 +60,12 @@ REPLAY_KEYS = (
     ("next", "done"), ("next", "terminated"), ("next", "truncated"),
 )
 
+#: What the loss reads of a sampled batch (the buffer gathers only these).
+LOSS_KEYS = (
+    "observation", "action",
+    ("next", "observation"), ("next", "action_mask"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
+)
+
 #: Offsets of the derived seeds from the run's seed (one place for every RNG of a run).
 SEED_OFFSETS = {"env": 0, "replay": 1, "member": 2}
 
@@ -117,12 +123,12 @@ def make_replay_buffer(cfg: Config, *, seed: int) -> BootstrapReplayBuffer:
         p_add=cfg.agent.p_add,
         batch_size=cfg.agent.batch_size,
         seed=seed + SEED_OFFSETS["replay"],
+        sample_keys=LOSS_KEYS,
     )
 
 
 def make_learner(net: EnsembleQNetwork, agent: AgentConfig):
-    """The member-aligned Double DQN loss (with its TD(0) value estimator built eagerly, so that a
-    checkpoint loads into a fresh loss), its ``HardUpdate`` and Adam over the trainable weights."""
+    """The member-aligned Double DQN loss, its ``HardUpdate`` and Adam over the trainable weights."""
     loss, updater, optim = make_loss_and_updater(
         net,
         gamma=agent.gamma,
@@ -131,7 +137,6 @@ def make_learner(net: EnsembleQNetwork, agent: AgentConfig):
         target_update_interval=agent.target_update_interval,
         lr=agent.lr,
     )
-    loss.make_value_estimator(gamma=agent.gamma)
     return loss, updater, optim
 
 
