@@ -23,7 +23,7 @@ train: setup
 	$(PY) scripts/evaluate.py outputs/quick/rpf_seed0
 
 test: setup
-	$(PY) -m pytest -q -n $(JOBS)
+	$(PY) -m pytest -q -n $(JOBS) --dist loadfile
 
 bench: setup
 	$(PY) scripts/bench.py all

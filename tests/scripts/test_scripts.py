@@ -60,6 +60,19 @@ def test_multirun_with_joblib_launcher(tmp_path):
         assert (tmp_path / f"rpf_seed{seed}" / "metrics.csv").exists()
 
 
+def test_sequential_multirun_of_both_agents(tmp_path):
+    _run(["scripts/train.py", "-m", *TINY, "seed=1", "agent=rpf,dqn", f"hydra.sweep.dir={tmp_path}"])
+    for agent in ("rpf", "dqn"):
+        assert (tmp_path / f"{agent}_seed1" / "metrics.csv").exists()
+
+
+def test_plot_script_on_a_tiny_run(trained_run, tmp_path):
+    proc = _run(["scripts/plot.py", str(trained_run.parent), "--out", str(tmp_path)])
+    assert (tmp_path / "fig5_return_success.png").stat().st_size > 1000
+    assert (tmp_path / "fig6_cv.png").stat().st_size > 1000
+    assert "fig5_return_success.png" in proc.stdout
+
+
 def test_bench_rejects_unknown_suite():
     proc = subprocess.run([sys.executable, "scripts/bench.py", "nope"], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode != 0 and "usage" in proc.stderr + proc.stdout
