@@ -1,0 +1,160 @@
+"""Reproduce the paper's experiments (Sect. IV): sweep, evaluate every final agent, summarise.
+
+``scripts/reproduce.py`` drives the three stages:
+
+* ``train``: the sweep ``seed=0..4 x agent=rpf,dqn`` at ``experiment=paper`` (optionally fewer steps),
+  two jobs at a time with the joblib launcher; re-running the same command resumes every run from
+  its checkpoint;
+* ``evaluate``: :func:`~rpf_torchrl.evaluation.evaluate_agent` on each run's ``agent.pt`` (in
+  distribution with and without the criterion, c_v^safe = 0.2 and the suggested value; the OOD sweep
+  10..20 m/s), written as ``evaluation.json`` next to it;
+* ``summarize``: ``summary.json`` (the shape below), ``per_seed.csv``, the figures and one small
+  RPF and one DQN agent under ``outputs/paper/``.
+
+``summary.json``::
+
+    {"scale": {"steps": N, "seeds": S},
+     "in_distribution": {"rpf"|"rpf_gated"|"dqn": {"success_rate"|"collision_rate"|"return": {"mean", "std"}}},
+     "cv_chosen": {"mean": x, "p99": x},
+     "ood": {"rpf"|"rpf_gated"|"dqn": {"10": {"collision_rate": x, "fallback_rate": x}, ..., "20": {...}}},
+     "beyond_paper": {...}}
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from rpf_torchrl.evaluation import evaluate_agent, load_agent, write_results
+
+#: summary variant -> (agent, policy in evaluation.json)
+VARIANTS = {
+    "rpf": ("rpf", "greedy"),
+    "rpf_gated": ("rpf", "gated"),
+    "rpf_gated_suggested": ("rpf", "gated_suggested"),
+    "dqn": ("dqn", "greedy"),
+}
+
+
+def find_runs(folder: str | Path) -> dict[str, dict[int, Path]]:
+    """``{agent: {seed: run_folder}}`` for every ``<agent>_seed<seed>`` folder holding an ``agent.pt``."""
+    runs: dict[str, dict[int, Path]] = {}
+    for agent_pt in sorted(Path(folder).rglob("agent.pt")):
+        name = agent_pt.parent.name
+        if "_seed" not in name:
+            continue
+        agent, seed = name.rsplit("_seed", 1)
+        if seed.isdigit():
+            runs.setdefault(agent, {})[int(seed)] = agent_pt.parent
+    if not runs:
+        raise ValueError(f"no runs (<agent>_seed<seed>/agent.pt) under {folder}")
+    return runs
+
+
+def evaluate_runs(folder: str | Path, *, episodes: int | None = None, force: bool = False) -> list[Path]:
+    """Evaluate every run's final agent (skipping those already evaluated at the same step)."""
+    written = []
+    for agent, seeds in find_runs(folder).items():
+        for seed, run in sorted(seeds.items()):
+            net, cfg = load_agent(run)
+            step = torch.load(run / "agent.pt", weights_only=False)["step"]
+            out = run / "evaluation.json"
+            if out.exists() and not force and json.loads(out.read_text()).get("step") == step:
+                continue
+            if episodes is not None:
+                cfg.evaluation.num_episodes = episodes
+            result = evaluate_agent(net, cfg)
+            result["step"] = step
+            write_results(result, run)
+            written.append(out)
+            print(f"evaluated {run} at step {step}", flush=True)
+    return written
+
+
+def _mean_std(values: list[float]) -> dict[str, float]:
+    arr = np.asarray(values, float)
+    return {"mean": float(arr.mean()), "std": float(arr.std())}
+
+
+def summarize(folder: str | Path, out_dir: str | Path) -> dict[str, Any]:
+    """Write ``summary.json``, ``per_seed.csv``, the figures and the two shipped agents to ``out_dir``."""
+    from rpf_torchrl.plotting import plot_all
+
+    folder, out_dir = Path(folder), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = find_runs(folder)
+    evals: dict[str, dict[int, dict]] = {}
+    steps = []
+    for agent, seeds in runs.items():
+        for seed, run in seeds.items():
+            path = run / "evaluation.json"
+            if not path.exists():
+                raise FileNotFoundError(f"{path} is missing: run the 'evaluate' stage first")
+            evals.setdefault(agent, {})[seed] = json.loads(path.read_text())
+            steps.append(evals[agent][seed]["step"])
+    summary: dict[str, Any] = {
+        "scale": {"steps": int(min(steps)), "seeds": int(min(len(s) for s in evals.values()))},
+        "in_distribution": {},
+        "cv_chosen": {},
+        "ood": {},
+        "beyond_paper": {},
+    }
+    per_seed_rows = []
+    for variant, (agent, policy) in VARIANTS.items():
+        if agent not in evals:
+            continue
+        seeds = evals[agent]
+        ind = [e["in_distribution"][policy] for e in seeds.values() if policy in e["in_distribution"]]
+        if not ind:
+            continue
+        summary["in_distribution"][variant] = {
+            k: _mean_std([m[k] for m in ind]) for k in ("success_rate", "collision_rate", "return", "fallback_rate")
+        }
+        speeds = list(next(iter(seeds.values()))["ood"])
+        summary["ood"][variant] = {
+            v: {k: float(np.mean([e["ood"][v][policy][k] for e in seeds.values()]))
+                for k in ("collision_rate", "fallback_rate", "success_rate")}
+            for v in speeds
+        }
+        for seed, e in sorted(seeds.items()):
+            m = e["in_distribution"][policy]
+            per_seed_rows.append({"variant": variant, "seed": seed, "step": e["step"], **{
+                k: m[k] for k in ("return", "success_rate", "collision_rate", "timeout_rate", "fallback_rate",
+                                  "cv_mean", "cv_p99")}})
+    if "rpf" in evals:
+        rpf = list(evals["rpf"].values())
+        summary["cv_chosen"] = {
+            "mean": float(np.mean([e["in_distribution"]["greedy"]["cv_mean"] for e in rpf])),
+            "p99": float(np.mean([e["in_distribution"]["greedy"]["cv_p99"] for e in rpf])),
+        }
+        summary["beyond_paper"] = {
+            "suggested_cv_safe": _mean_std([e["suggested_cv_safe"] for e in rpf]),
+            "auc_collision_vs_normal": _mean_std(
+                [e["auc"]["collision_vs_normal"] for e in rpf if not math.isnan(e["auc"]["collision_vs_normal"])]
+                or [float("nan")]),
+            "auc_ood_vs_in_distribution": _mean_std([e["auc"]["ood_vs_in_distribution"] for e in rpf]),
+        }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    with open(out_dir / "per_seed.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(per_seed_rows[0]))
+        w.writeheader()
+        w.writerows(per_seed_rows)
+    for agent, seeds in runs.items():  # per-seed training curves
+        for seed, run in seeds.items():
+            shutil.copy(run / "metrics.csv", out_dir / f"metrics_{agent}_seed{seed}.csv")
+    agents_dir = out_dir / "agents"
+    agents_dir.mkdir(exist_ok=True)
+    for agent, seeds in runs.items():  # the networks of seed 0 (or the lowest seed), small
+        shutil.copy(seeds[min(seeds)] / "agent.pt", agents_dir / f"{agent}.pt")
+    plot_all(folder, out_dir / "figures")
+    return summary
+
+
+__all__ = ["VARIANTS", "evaluate_runs", "find_runs", "summarize"]

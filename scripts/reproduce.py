@@ -1,0 +1,48 @@
+"""Reproduce the paper's experiments: train the sweep, evaluate every final agent, summarise.
+
+    python scripts/reproduce.py train --sweep-dir outputs/paper_runs [--steps 1000000] [--jobs 2]
+    python scripts/reproduce.py evaluate --sweep-dir outputs/paper_runs
+    python scripts/reproduce.py summarize --sweep-dir outputs/paper_runs --out outputs/paper
+
+`train` runs `scripts/train.py -m experiment=paper seed=0,1,2,3,4 agent=rpf,dqn` with the joblib
+launcher; running it again resumes every unfinished run from its checkpoint.
+"""
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+from rpf_torchrl.reproduce import evaluate_runs, summarize
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("stage", choices=["train", "evaluate", "summarize"])
+    p.add_argument("--sweep-dir", default="outputs/paper_runs", help="where the runs live")
+    p.add_argument("--out", default="outputs/paper", help="summarize: where the committed results go")
+    p.add_argument("--steps", type=int, default=None, help="train: steps per run (default: the paper's 3M)")
+    p.add_argument("--seeds", default="0,1,2,3,4", help="train: comma-separated seeds")
+    p.add_argument("--agents", default="rpf,dqn", help="train: comma-separated agents")
+    p.add_argument("--jobs", type=int, default=2, help="train: parallel jobs (joblib launcher)")
+    p.add_argument("--episodes", type=int, default=None, help="evaluate: test episodes (default: 100)")
+    a = p.parse_args(argv)
+    if a.stage == "train":
+        cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "-m", "experiment=paper",
+               f"seed={a.seeds}", f"agent={a.agents}", "hydra/launcher=joblib", f"hydra.launcher.n_jobs={a.jobs}",
+               f"hydra.sweep.dir={a.sweep_dir}", "logger.progress_bar=false"]
+        if a.steps is not None:
+            cmd.append(f"training.total_steps={a.steps}")
+        print(" ".join(cmd), flush=True)
+        raise SystemExit(subprocess.call(cmd, cwd=ROOT))
+    if a.stage == "evaluate":
+        evaluate_runs(a.sweep_dir, episodes=a.episodes)
+    else:
+        summary = summarize(a.sweep_dir, a.out)
+        print(f"wrote {a.out}/summary.json (scale: {summary['scale']})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,46 @@
+"""The reproduction stages on tiny runs: evaluate every run, then summary.json in the documented shape."""
+
+import json
+
+import pytest
+
+from rpf_torchrl.config import compose
+from rpf_torchrl.reproduce import evaluate_runs, find_runs, summarize
+from rpf_torchrl.train import train
+
+TINY = ["training=debug", "training.total_steps=300", "evaluation.interval=300", "evaluation.num_episodes=4",
+        "evaluation.ood_speeds=[10,20]", "logger.progress_bar=false"]
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep")
+    for agent in ("rpf", "dqn"):
+        for seed in (0, 1):
+            train(compose(TINY + [f"agent={agent}", f"seed={seed}"]), run_dir=root / f"{agent}_seed{seed}")
+    return root
+
+
+def test_summary_has_the_documented_shape(sweep, tmp_path):
+    assert {a: sorted(s) for a, s in find_runs(sweep).items()} == {"rpf": [0, 1], "dqn": [0, 1]}
+    assert len(evaluate_runs(sweep)) == 4
+    assert evaluate_runs(sweep) == []  # already evaluated at the same step: nothing to redo
+    s = summarize(sweep, tmp_path)
+    assert s["scale"] == {"steps": 300, "seeds": 2}
+    for variant in ("rpf", "rpf_gated", "dqn"):
+        for k in ("success_rate", "collision_rate", "return"):
+            assert set(s["in_distribution"][variant][k]) == {"mean", "std"}
+        assert set(s["ood"][variant]) == {"10", "20"}
+        assert set(s["ood"][variant]["20"]) >= {"collision_rate", "fallback_rate"}
+    assert s["cv_chosen"]["p99"] >= s["cv_chosen"]["mean"] > 0
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk["scale"] == s["scale"]
+    assert (tmp_path / "agents" / "rpf.pt").exists() and (tmp_path / "agents" / "dqn.pt").exists()
+    assert (tmp_path / "per_seed.csv").exists()
+    assert (tmp_path / "figures" / "fig8_ood.png").exists()
+
+
+def test_summarize_needs_the_evaluations(tmp_path):
+    train(compose(TINY + ["seed=3"]), run_dir=tmp_path / "runs" / "rpf_seed3")
+    with pytest.raises(FileNotFoundError, match="evaluate"):
+        summarize(tmp_path / "runs", tmp_path / "out")
