@@ -1,0 +1,16 @@
+"""Smoke tests of `scripts/bench.py update` and `train` at tiny sizes (figures are not asserted)."""
+
+from rpf_torchrl.benchmarks import train as bench_train
+from rpf_torchrl.benchmarks import update as bench_update
+
+
+def test_update_benchmark_smoke(capsys):
+    bench_update.main(["--capacity", "2000", "--repeats", "3", "--warmup", "1", "--threads", "1"])
+    out = capsys.readouterr().out
+    assert "batched" in out and "×" in out and "sampling" in out.lower()
+
+
+def test_train_benchmark_smoke(capsys):
+    out = bench_train.main(["--steps", "100", "--warmup", "100", "--steps-per-collect", "25"])
+    assert set(out) == {"rpf", "dqn"} and all(v > 0 for v in out.values())
+    assert "3M steps in" in capsys.readouterr().out
