@@ -114,8 +114,29 @@ class EnsembleLinear(nn.Module):
         )
 
 
+def _dueling_matrix(n_actions: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``C [1 + A, A]`` with ``[V, A_1..A_A] @ C = V + A − mean_a A`` (cached per dtype/device)."""
+    key = (n_actions, dtype, device)
+    c = _DUELING_MATRICES.get(key)
+    if c is None:
+        c = torch.full((1 + n_actions, n_actions), -1.0 / n_actions, dtype=torch.float64)
+        c[0] = 1.0
+        c[1:] += torch.eye(n_actions, dtype=torch.float64)
+        c = _DUELING_MATRICES[key] = c.to(device=device, dtype=dtype)
+    return c
+
+
+_DUELING_MATRICES: dict = {}
+
+
 class _EnsembleTrunk(nn.Module):
-    """One network (``f`` or ``p``) for all K members: slot layers, ego layer, joint layer, head."""
+    """One network (``f`` or ``p``) for all K members: slot layers, ego layer, joint layer, head.
+
+    :meth:`forward` calls the :class:`EnsembleLinear` modules (hooks work); :meth:`functional` runs
+    the same computation from given weight tensors (in :meth:`weights` order), which lets the loss
+    evaluate the target ``f`` and the prior straight from its parameter containers, without swapping
+    parameters into the module.
+    """
 
     def __init__(
         self,
@@ -149,22 +170,67 @@ class _EnsembleTrunk(nn.Module):
         # One head matmul: column 0 is V(s) (dueling), the remaining n_actions columns are A(s, ·).
         self.head = EnsembleLinear(K, joint_hidden, n_actions + int(dueling), frozen=frozen)
 
+    def layers(self) -> list[EnsembleLinear]:
+        """The layers in evaluation order: slot layers, ego layer, joint layer, head."""
+        return [*self.slot_layers, self.ego_layer, self.joint_layer, self.head]
+
+    def weight_names(self) -> list[str]:
+        """Names (relative to this trunk) of the tensors returned by :meth:`weights`, in order."""
+        names = [f"slot_layers.{i}" for i in range(len(self.slot_layers))] + ["ego_layer", "joint_layer", "head"]
+        return [f"{n}.{t}" for n in names for t in ("weight", "bias")]
+
+    def weights(self) -> list[Tensor]:
+        """``[weight, bias]`` of every layer of :meth:`layers`, flattened in that order."""
+        return [t for layer in self.layers() for t in (layer.weight, layer.bias)]
+
     def forward(self, obs_KNO: Tensor) -> Tensor:
+        return self._run(obs_KNO, self.layers())
+
+    def functional(self, weights: Sequence[Tensor], obs_GNO: Tensor) -> Tensor:
+        """Same as :meth:`forward` with the given ``weights`` (:meth:`weights` order, each ``[G, ...]``).
+
+        ``G`` is the leading dim of every weight and of ``obs_GNO`` ``[G, N, O]``; row ``g`` goes
+        through member ``g`` of the weights only. No shape checks (the caller's job).
+
+        >>> trunk = EnsembleQNetwork(num_members=2).f
+        >>> x = torch.rand(2, 5, 27)
+        >>> torch.equal(trunk.functional(trunk.weights(), x), trunk(x))
+        True
+        """
+        linears = [_BoundLinear(weights[i], weights[i + 1]) for i in range(0, len(weights), 2)]
+        return self._run(obs_GNO, linears)
+
+    def _run(self, obs_KNO: Tensor, linears) -> Tensor:
         K, N, _ = obs_KNO.shape
+        *slot_linears, ego_linear, joint_linear, head_linear = linears
         ego_KNE = obs_KNO[..., : self.ego_dim]
         # [K, N, n_slots*slot_dim] -> [K, N*n_slots, slot_dim]: every slot through the same weights.
         slots_KSD = obs_KNO[..., self.ego_dim :].reshape(K, N * self.n_slots, self.slot_dim)
-        for layer in self.slot_layers:
-            slots_KSD = torch.relu(layer(slots_KSD))
-        # Back to [K, N, n_slots*hidden], slot order preserved (slot1 features first).
-        slots_KNH = slots_KSD.reshape(K, N, -1)
-        ego_KNH = torch.relu(self.ego_layer(ego_KNE))
-        joint_KNH = torch.relu(self.joint_layer(torch.cat([ego_KNH, slots_KNH], dim=-1)))
-        out_KNH = self.head(joint_KNH)
+        # In-place ReLU on fresh matmul outputs: autograd-safe (baddbmm's backward does not need its
+        # output), one allocation less per layer.
+        for linear in slot_linears:
+            slots_KSD = torch.relu_(linear(slots_KSD))
+        # Back to [K, N, n_slots*hidden] (a view), slot order preserved (slot1 features first).
+        slots_KNH = slots_KSD.view(K, N, -1)
+        ego_KNH = torch.relu_(ego_linear(ego_KNE))
+        joint_KNH = torch.relu_(joint_linear(torch.cat([ego_KNH, slots_KNH], dim=-1)))
+        out_KNH = head_linear(joint_KNH)
         if not self.dueling:
             return out_KNH
-        v_KN1, a_KNA = out_KNH[..., :1], out_KNH[..., 1:]
-        return v_KN1 + a_KNA - a_KNA.mean(dim=-1, keepdim=True)
+        # V + A − mean_a A as one matmul with a constant [1+A, A] matrix (fewer ops than slicing).
+        return torch.matmul(out_KNH, _dueling_matrix(self.n_actions, out_KNH.dtype, out_KNH.device))
+
+
+class _BoundLinear:
+    """``x ↦ baddbmm(bias, x, weight)`` for given tensors (the functional twin of EnsembleLinear)."""
+
+    __slots__ = ("weight", "bias")
+
+    def __init__(self, weight: Tensor, bias: Tensor) -> None:
+        self.weight, self.bias = weight, bias
+
+    def __call__(self, x: Tensor) -> Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
 
 
 class EnsembleQNetwork(nn.Module):
@@ -259,6 +325,15 @@ class EnsembleQNetwork(nn.Module):
         )
         self.f = _EnsembleTrunk(**arch, frozen=False)
         self.prior = _EnsembleTrunk(**arch, frozen=True) if prior_scale > 0.0 else None
+
+    def trunk_weight_names(self) -> list[str]:
+        """Names (relative to the net) of ``f``'s tensors in the order ``net.f.functional`` takes them
+        (``net.f.weights()``); the prior's are the same with ``"prior."`` for ``"f."``.
+
+        >>> EnsembleQNetwork(num_members=2).trunk_weight_names()[:3]
+        ['f.slot_layers.0.weight', 'f.slot_layers.0.bias', 'f.slot_layers.1.weight']
+        """
+        return [f"f.{n}" for n in self.f.weight_names()]
 
     def _q_KNA(self, obs_KNO: Tensor) -> Tensor:
         q_KNA = self.f(obs_KNO)

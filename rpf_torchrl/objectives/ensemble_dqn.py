@@ -235,42 +235,32 @@ class EnsembleDQNLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Loss of a member-aligned ``[K, M]`` batch; see the class docstring for keys and outputs.
 
-        Cost: two batched network calls. The online network sees ``s`` and ``s'`` in one call
-        (``[K, 2M]``; the ``s'`` half is detached and only used for Double DQN's argmax), the target
-        network sees ``s'`` under ``torch.no_grad()``. The online parameters are
-        ``value_network_params`` themselves (the same tensors as the module's), so the online call
-        needs no parameter swap; the target call swaps in ``target_value_network_params``.
+        Cost, when the value network is an :class:`~rpf_torchrl.modules.EnsembleQNetwork` (wrapped by
+        :func:`~rpf_torchrl.modules.make_ensemble_value_module` in member-aligned mode, as this loss
+        builds it): four batched trunk passes from weights read directly from ``value_network_params`` and
+        ``target_value_network_params`` (no module call, no parameter swap):
+
+        * with gradient: the online ``f`` at ``s`` (``[K, M]``; the backward pass covers only these rows);
+        * without: the online ``f`` at ``s'`` (Double DQN's argmax), the target ``f`` at ``s'`` and the
+          prior at ``[s', s]`` (``[K, 2M]``).
+
+        The frozen prior is computed once per state and shared by the online and the target value at
+        ``s'``: it is the same network in both (buffers, never trained; ``HardUpdate`` copies identical
+        values), so this is the same computation as running the whole target network, with fewer ops.
+
+        Any other member-aligned value module takes the generic path: the online network on ``s`` and
+        ``s'`` in one call (``[K, 2M]``, the ``s'`` half detached), the target network (parameters swapped
+        in from ``target_value_network_params``) on ``s'`` under ``torch.no_grad()``.
         """
         if tensordict.ndim != 2:
             raise ValueError(
                 f"EnsembleDQNLoss expects a member-aligned batch [K, M], got batch_size {tuple(tensordict.batch_size)}"
             )
-        keys = self.tensor_keys
-        K, M = tensordict.batch_size
-        next_td = tensordict.get("next")
-        in_keys = self.value_network_in_keys
-        if self.double_dqn:
-            both = TensorDict(
-                {k: torch.cat([tensordict.get(k), next_td.get(k)], dim=1) for k in in_keys},
-                batch_size=[K, 2 * M],
-            )
-            q_both = self._online(both).get(keys.action_value)
-            q_KMA, q_next_online = q_both[:, :M], q_both[:, M:].detach()
+        fast = self._fast_weights()
+        if fast is not None:
+            q_sa_KM, target_KM = self._fast_q_and_target(tensordict, *fast)
         else:
-            q_KMA = self._online(tensordict.select(*in_keys)).get(keys.action_value)
-        action = tensordict.get(keys.action)
-        if action.ndim == q_KMA.ndim:
-            action = action.squeeze(-1)
-        q_sa_KM = q_KMA.gather(-1, action.unsqueeze(-1)).squeeze(-1)
-
-        with torch.no_grad():
-            mask = next_td.get(keys.action_mask) if self.use_action_mask else None
-            q_next_target = self._target_q(next_td.select(*in_keys))
-            a_star = self._masked_argmax(q_next_online if self.double_dqn else q_next_target, mask)
-            next_value = q_next_target.gather(-1, a_star)  # [K, M, 1]
-            # y = r + γ (1 − terminated) Q⁻(s', a*), by TorchRL's TD(0) estimator
-            target_KM = self.value_estimator.value_estimate(tensordict, next_value=next_value).squeeze(-1)
-
+            q_sa_KM, target_KM = self._generic_q_and_target(tensordict)
         elementwise = F.huber_loss(q_sa_KM, target_KM, reduction="none", delta=self.delta)
         loss_per_member = elementwise.mean(-1)
         loss = loss_per_member.sum()
@@ -284,6 +274,133 @@ class EnsembleDQNLoss(LossModule):
             q_mean=q_mean,
             target_mean=target_KM.mean(),
         )
+
+    def _gather_action(self, tensordict: TensorDictBase, q_KMA: torch.Tensor) -> torch.Tensor:
+        action = tensordict.get(self.tensor_keys.action)
+        if action.ndim == q_KMA.ndim:
+            action = action.squeeze(-1)
+        return q_KMA.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+
+    def _td0_target(
+        self, tensordict: TensorDictBase, q_next_online, q_next_target: torch.Tensor, mask
+    ) -> torch.Tensor:
+        a_star = self._masked_argmax(q_next_online if self.double_dqn else q_next_target, mask)
+        next_value = q_next_target.gather(-1, a_star)  # [K, M, 1]
+        # y = r + γ (1 − terminated) Q⁻(s', a*), by TorchRL's TD(0) estimator
+        return self.value_estimator.value_estimate(tensordict, next_value=next_value).squeeze(-1)
+
+    def _generic_q_and_target(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        keys = self.tensor_keys
+        K, M = tensordict.batch_size
+        next_td = tensordict.get("next")
+        in_keys = self.value_network_in_keys
+        q_next_online = None
+        if self.double_dqn:
+            both = TensorDict(
+                {k: torch.cat([tensordict.get(k), next_td.get(k)], dim=1) for k in in_keys},
+                batch_size=[K, 2 * M],
+            )
+            q_both = self._online(both).get(keys.action_value)
+            q_KMA, q_next_online = q_both[:, :M], q_both[:, M:].detach()
+        else:
+            q_KMA = self._online(tensordict.select(*in_keys)).get(keys.action_value)
+        q_sa_KM = self._gather_action(tensordict, q_KMA)
+        with torch.no_grad():
+            mask = next_td.get(keys.action_mask) if self.use_action_mask else None
+            q_next_target = self._target_q(next_td.select(*in_keys))
+            target_KM = self._td0_target(tensordict, q_next_online, q_next_target, mask)
+        return q_sa_KM, target_KM
+
+    def _fast_q_and_target(
+        self, tensordict: TensorDictBase, net, online_f, target_f, prior
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        obs_key = self.value_network_in_keys[0]
+        next_td = tensordict.get("next")
+        obs_KMO, next_obs_KMO = tensordict.get(obs_key), next_td.get(obs_key)
+        K, O = net.num_members, net.obs_dim
+        for x in (obs_KMO, next_obs_KMO):
+            if x.shape[0] != K or x.shape[-1:] != (O,):
+                raise ValueError(
+                    f"member_aligned=True expects observation [K={K}, *M, {O}] (row k for member k), "
+                    f"got shape {tuple(x.shape)}"
+                )
+        beta, trunk = net.prior_scale, net.f.functional
+        with torch.no_grad():
+            # Separate [K, M] passes measured faster than one pass over stacked weight sets.
+            f_next_online = trunk(online_f, next_obs_KMO) if self.double_dqn else None
+            # without a target network, the (detached) online f is the target's f
+            if self.delay_value:
+                f_next_target = trunk(target_f, next_obs_KMO)
+            else:
+                f_next_target = f_next_online if self.double_dqn else trunk(online_f, next_obs_KMO)
+            if prior is not None:
+                # the prior once for [s', s]; p(s') serves the online and the target value alike
+                p_next, p_KMA = trunk(prior, torch.cat([next_obs_KMO, obs_KMO], dim=1)).chunk(2, dim=1)
+                q_next_target = f_next_target + beta * p_next
+                q_next_online = f_next_online + beta * p_next if self.double_dqn else None
+            else:
+                q_next_target, q_next_online = f_next_target, f_next_online
+        q_KMA = net.f.functional(online_f, obs_KMO)
+        if prior is not None:
+            q_KMA = q_KMA + beta * p_KMA
+        q_sa_KM = self._gather_action(tensordict, q_KMA)
+        with torch.no_grad():
+            mask = next_td.get(self.tensor_keys.action_mask) if self.use_action_mask else None
+            target_KM = self._td0_target(tensordict, q_next_online, q_next_target, mask)
+        return q_sa_KM, target_KM
+
+    def _fast_weights(self):
+        """``(net, online f, target f, prior)`` weight lists for the direct path, or ``None``.
+
+        The direct path applies when the value network is ``make_ensemble_value_module(net,
+        member_aligned=True)`` with no hooks. The tensors are those of ``value_network_params`` /
+        ``target_value_network_params`` (updated in place by the optimiser and ``HardUpdate``); the
+        list is cached, and the cache is erased by ``.to()``/``.apply`` (LossModule) and by
+        :meth:`load_state_dict`.
+        """
+        cached = self.__dict__.get("_cache_fast_weights")
+        if cached is None:
+            cached = self.__dict__["_cache_fast_weights"] = self._build_fast_weights()
+        if not cached:
+            return None
+        if any(m._forward_hooks or m._forward_pre_hooks for m in cached[0]):
+            return None
+        return cached[1:]
+
+    def _build_fast_weights(self) -> tuple:
+        from rpf_torchrl.modules.ensemble import EnsembleQNetwork, EnsembleQNetworkMode
+
+        vn = self.value_network
+        mode = getattr(vn, "module", None)
+        if not (
+            type(vn) is TensorDictModule
+            and type(mode) is EnsembleQNetworkMode
+            and mode.member_aligned
+            and type(mode.net) is EnsembleQNetwork
+            and len(vn.in_keys) == 1
+            and vn.out_keys == [self.tensor_keys.action_value]
+        ):
+            return ()
+        net = mode.net
+        names = net.trunk_weight_names()
+
+        def get(params, name):
+            return params.get(("module", "net", *name.split(".")))
+
+        try:
+            online = [get(self.value_network_params, n) for n in names]
+            target = [get(self.target_value_network_params, n) for n in names] if self.delay_value else None
+            prior = None
+            if net.prior is not None:
+                prior = [get(self.value_network_params, "prior." + n[len("f."):]) for n in names]
+        except KeyError:
+            return ()
+        return (list(vn.modules()), net, online, target, prior)
+
+    def load_state_dict(self, *args, **kwargs):
+        out = super().load_state_dict(*args, **kwargs)
+        self._erase_cache()
+        return out
 
     def _online(self, td: TensorDictBase) -> TensorDictBase:
         if self._online_params_are_module_params():

@@ -311,3 +311,74 @@ def test_loss_state_dict_round_trip_into_a_fresh_loss():
     data = batch(K, 8, seed=99)
     torch.testing.assert_close(fresh(data)["loss"], loss_fn(data)["loss"])
     assert not _target_equals_online(fresh)  # the target copy was restored, not re-cloned
+
+
+class _AlignedWrapper(nn.Module):
+    """A member-aligned value module the loss does not recognise: forces its generic path."""
+
+    def __init__(self, net: EnsembleQNetwork) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, observation):
+        return self.net(observation, member_aligned=True)
+
+
+def _generic_loss(net: EnsembleQNetwork, **kwargs) -> EnsembleDQNLoss:
+    from tensordict.nn import TensorDictModule
+
+    module = TensorDictModule(_AlignedWrapper(net), in_keys=["observation"], out_keys=["action_value"])
+    return EnsembleDQNLoss(module, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "K, beta, kwargs",
+    [
+        (3, 1.0, {}),
+        (1, 0.0, {}),
+        (3, 2.0, dict(double_dqn=False)),
+        (3, 1.0, dict(double_dqn=False, delay_value=False)),
+        (2, 0.0, dict(double_dqn=False, delay_value=False)),
+    ],
+)
+def test_direct_path_equals_generic_module_path(K, beta, kwargs):
+    # The loss evaluates an EnsembleQNetwork straight from its parameter containers and computes the
+    # frozen prior once for the online and target values; a generic value module runs the whole online
+    # and target networks. Same losses and gradients, also after a target update.
+    torch.manual_seed(2)
+    net = EnsembleQNetwork(num_members=K, prior_scale=beta)
+    net_g = copy.deepcopy(net)
+    fast, generic = EnsembleDQNLoss(net, **kwargs), _generic_loss(net_g, **kwargs)
+    assert fast._fast_weights() is not None and generic._fast_weights() is None
+    updaters = []
+    if kwargs.get("delay_value", True):
+        updaters = [HardUpdate(fast, value_network_update_interval=1), HardUpdate(generic, value_network_update_interval=1)]
+    for step in range(3):
+        perturb_(net, scale=0.2, seed=step)
+        perturb_(net_g, scale=0.2, seed=step)
+        data = batch(K, 16, seed=20 + step)
+        out_f, out_g = fast(data), generic(data)
+        for key in out_g.keys():
+            torch.testing.assert_close(out_f[key], out_g[key])
+        g_f = torch.autograd.grad(out_f["loss"], list(net.parameters()))
+        g_g = torch.autograd.grad(out_g["loss"], list(net_g.parameters()))
+        for a, b in zip(g_f, g_g):
+            torch.testing.assert_close(a, b)
+        for u in updaters:
+            u.step()
+
+
+def test_direct_path_honours_hooks_and_device_moves():
+    net = EnsembleQNetwork(num_members=2)
+    loss_fn = EnsembleDQNLoss(net)
+    assert loss_fn._fast_weights() is not None
+    calls = []
+    handle = net.f.head.register_forward_hook(lambda m, i, o: calls.append(o.shape))
+    loss_fn(batch(2, 4))
+    assert calls  # a hook on the network: the loss calls the modules
+    handle.remove()
+    assert loss_fn._fast_weights() is not None
+    loss_fn.to(torch.float64)  # .to() erases the cached weight lists
+    assert "_cache_fast_weights" not in loss_fn.__dict__
+    out = loss_fn(batch(2, 4).apply(lambda t: t.double() if t.is_floating_point() else t))
+    assert out["loss"].dtype == torch.float64
