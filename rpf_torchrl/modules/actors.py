@@ -16,12 +16,12 @@ import math
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential, dispatch, skip_existing
 from torch import Tensor
 from torchrl.data import Categorical
 from torchrl.modules import EGreedyModule
 
-from rpf_torchrl.modules.ensemble import EnsembleQNetwork, make_ensemble_value_module
+from rpf_torchrl.modules.ensemble import EnsembleQNetwork, EnsembleQNetworkMode, make_ensemble_value_module
 
 __all__ = [
     "FALLBACK_ACTION",
@@ -30,6 +30,7 @@ __all__ = [
     "make_thompson_actor",
     "make_gated_actor",
     "make_dqn_actor",
+    "EnsembleActor",
 ]
 
 # Same value as the env's constant (not imported on purpose: modules do not depend on envs/).
@@ -72,6 +73,48 @@ class _KeyedModule(TensorDictModuleBase):
                 f"{self.action_mask_key!r} has shape {tuple(mask_BA.shape)}, expected {tuple(q_BA.shape)}"
             )
         return mask_BA.to(torch.bool)
+
+
+class EnsembleActor(TensorDictSequential):
+    """The :class:`~tensordict.nn.TensorDictSequential` built by the ``make_*_actor`` factories.
+
+    Same modules, keys and results as a plain ``TensorDictSequential``; a plain call
+    ``actor(tensordict)`` (in place, no ``tensordict_out``, no ``set_skip_existing``) runs the modules
+    one after the other on ``tensordict`` directly, and the ensemble value module (``[0]``, from
+    :func:`~rpf_torchrl.modules.make_ensemble_value_module`, without hooks) as one tensor call: the
+    per-step overhead of acting stays small next to the network. Any other call takes
+    ``TensorDictSequential``'s own path.
+    """
+
+    @dispatch(auto_batch_size=False)
+    def forward(self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs):
+        if (
+            tensordict_out is not None
+            or kwargs
+            or self.inplace not in (None, True)
+            or self._select_before_return
+            or self.partial_tolerant
+            or skip_existing()
+        ):
+            return super().forward(tensordict, tensordict_out, **kwargs)
+        for module in self._module_iter():
+            if _is_plain_value_module(module):
+                tensordict.set(module.out_keys[0], module.module(tensordict.get(module.in_keys[0])))
+            else:
+                tensordict = module(tensordict)
+        return tensordict
+
+
+def _is_plain_value_module(module) -> bool:
+    # make_ensemble_value_module's TensorDictModule, with nothing that its own call would add
+    return (
+        type(module) is TensorDictModule
+        and type(module.module) is EnsembleQNetworkMode
+        and len(module.in_keys) == 1
+        and len(module.out_keys) == 1
+        and not (module._forward_hooks or module._forward_pre_hooks)
+        and not (module.module._forward_hooks or module.module._forward_pre_hooks)
+    )
 
 
 def _masked_argmax(values_BA: Tensor, allowed_BA: Tensor) -> Tensor:
@@ -254,8 +297,8 @@ def make_thompson_actor(
     ensemble_index_key="ensemble_index",
     action_mask_key="action_mask",
     action_key="action",
-) -> TensorDictSequential:
-    """Training actor of the ensemble RPF agent: ``TensorDictSequential(value module, Thompson)``.
+) -> EnsembleActor:
+    """Training actor of the ensemble RPF agent: ``EnsembleActor(value module, Thompson)``.
 
     Reads ``observation [*B, 27]``, ``ensemble_index [*B]``, ``action_mask [*B, 6]``; writes
     ``action_value [*B, K, 6]`` and ``action [*B]``. The env must carry ``ensemble_index``
@@ -268,7 +311,7 @@ def make_thompson_actor(
     >>> actor(td)["action"].shape
     torch.Size([4])
     """
-    return TensorDictSequential(
+    return EnsembleActor(
         make_ensemble_value_module(
             net, member_aligned=False, observation_key=observation_key, action_value_key=action_value_key
         ),
@@ -291,8 +334,8 @@ def make_gated_actor(
     action_value_key="action_value",
     action_mask_key="action_mask",
     action_key="action",
-) -> TensorDictSequential:
-    """Evaluation actor (paper Eq. 6): ``TensorDictSequential(value module, ConfidenceGatedQValueModule)``.
+) -> EnsembleActor:
+    """Evaluation actor (paper Eq. 6): ``EnsembleActor(value module, ConfidenceGatedQValueModule)``.
 
     Reads ``observation``, ``action_mask``; writes ``action_value``, ``action``, ``cv``,
     ``fallback_used``, ``action_cv`` (shapes as in :class:`ConfidenceGatedQValueModule`).
@@ -305,7 +348,7 @@ def make_gated_actor(
     >>> td["action"].shape, td["cv"].shape, td["fallback_used"].any().item()
     (torch.Size([2]), torch.Size([2, 6]), False)
     """
-    return TensorDictSequential(
+    return EnsembleActor(
         make_ensemble_value_module(
             net, member_aligned=False, observation_key=observation_key, action_value_key=action_value_key
         ),
@@ -330,10 +373,10 @@ def make_dqn_actor(
     action_value_key="action_value",
     action_mask_key="action_mask",
     action_key="action",
-) -> TensorDictSequential:
+) -> EnsembleActor:
     """DQN-baseline training actor: mean-greedy (``cv_safe=inf``) then TorchRL's ε-greedy.
 
-    ``TensorDictSequential(value module, ConfidenceGatedQValueModule(cv_safe=inf), EGreedyModule)``.
+    ``EnsembleActor(value module, ConfidenceGatedQValueModule(cv_safe=inf), EGreedyModule)``.
     The :class:`~torchrl.modules.EGreedyModule` is ``actor[-1]``: call ``actor[-1].step(n)`` after
     ``n`` env steps to anneal ε linearly from ``eps_init`` to ``eps_end`` over ``annealing_num_steps``
     (paper Table II: 1 → 0.05 over 1e6). Random actions are drawn uniformly among the *available*
@@ -367,7 +410,7 @@ def make_dqn_actor(
         action_key=action_key,
         action_mask_key=action_mask_key,
     )
-    return TensorDictSequential(
+    return EnsembleActor(
         make_ensemble_value_module(
             net, member_aligned=False, observation_key=observation_key, action_value_key=action_value_key
         ),

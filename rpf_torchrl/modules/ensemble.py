@@ -132,10 +132,11 @@ _DUELING_MATRICES: dict = {}
 class _EnsembleTrunk(nn.Module):
     """One network (``f`` or ``p``) for all K members: slot layers, ego layer, joint layer, head.
 
-    :meth:`forward` calls the :class:`EnsembleLinear` modules (hooks work); :meth:`functional` runs
-    the same computation from given weight tensors (in :meth:`weights` order), which lets the loss
-    evaluate the target ``f`` and the prior straight from its parameter containers, without swapping
-    parameters into the module.
+    :meth:`functional` runs the computation from given weight tensors (in :meth:`weights` order),
+    which lets the loss evaluate the target ``f`` and the prior straight from its parameter containers,
+    without swapping parameters into the module. :meth:`forward` does the same with the layers' own
+    weights, or calls the :class:`EnsembleLinear` modules when a forward hook is registered (so hooks
+    work).
     """
 
     def __init__(
@@ -184,13 +185,20 @@ class _EnsembleTrunk(nn.Module):
         return [t for layer in self.layers() for t in (layer.weight, layer.bias)]
 
     def forward(self, obs_KNO: Tensor) -> Tensor:
-        return self._run(obs_KNO, self.layers())
+        layers = self.layers()
+        K = layers[0].num_members
+        if obs_KNO.dim() != 3 or obs_KNO.shape[0] != K:
+            raise ValueError(f"trunk expects input [K={K}, N, in], got {tuple(obs_KNO.shape)}")
+        if _have_forward_hooks(layers):
+            # through the modules, so that their hooks run (and see outputs that are not modified later)
+            return self._run(obs_KNO, layers, inplace=False)
+        return self._run(obs_KNO, [_BoundLinear(layer.weight, layer.bias) for layer in layers], inplace=True)
 
     def functional(self, weights: Sequence[Tensor], obs_GNO: Tensor) -> Tensor:
         """Same as :meth:`forward` with the given ``weights`` (:meth:`weights` order, each ``[G, ...]``).
 
         ``G`` is the leading dim of every weight and of ``obs_GNO`` ``[G, N, O]``; row ``g`` goes
-        through member ``g`` of the weights only. No shape checks (the caller's job).
+        through member ``g`` of the weights only. No shape checks (the caller's job), no module hooks.
 
         >>> trunk = EnsembleQNetwork(num_members=2).f
         >>> x = torch.rand(2, 5, 27)
@@ -198,27 +206,36 @@ class _EnsembleTrunk(nn.Module):
         True
         """
         linears = [_BoundLinear(weights[i], weights[i + 1]) for i in range(0, len(weights), 2)]
-        return self._run(obs_GNO, linears)
+        return self._run(obs_GNO, linears, inplace=True)
 
-    def _run(self, obs_KNO: Tensor, linears) -> Tensor:
+    def _run(self, obs_KNO: Tensor, linears, *, inplace: bool) -> Tensor:
         K, N, _ = obs_KNO.shape
+        # In-place ReLU on fresh matmul outputs is autograd-safe (baddbmm's backward does not need its
+        # output) and saves an allocation per layer; not when module hooks may hold those outputs.
+        relu = torch.relu_ if inplace else torch.relu
         *slot_linears, ego_linear, joint_linear, head_linear = linears
         ego_KNE = obs_KNO[..., : self.ego_dim]
         # [K, N, n_slots*slot_dim] -> [K, N*n_slots, slot_dim]: every slot through the same weights.
         slots_KSD = obs_KNO[..., self.ego_dim :].reshape(K, N * self.n_slots, self.slot_dim)
-        # In-place ReLU on fresh matmul outputs: autograd-safe (baddbmm's backward does not need its
-        # output), one allocation less per layer.
         for linear in slot_linears:
-            slots_KSD = torch.relu_(linear(slots_KSD))
+            slots_KSD = relu(linear(slots_KSD))
         # Back to [K, N, n_slots*hidden] (a view), slot order preserved (slot1 features first).
         slots_KNH = slots_KSD.view(K, N, -1)
-        ego_KNH = torch.relu_(ego_linear(ego_KNE))
-        joint_KNH = torch.relu_(joint_linear(torch.cat([ego_KNH, slots_KNH], dim=-1)))
+        ego_KNH = relu(ego_linear(ego_KNE))
+        joint_KNH = relu(joint_linear(torch.cat([ego_KNH, slots_KNH], dim=-1)))
         out_KNH = head_linear(joint_KNH)
         if not self.dueling:
             return out_KNH
         # V + A − mean_a A as one matmul with a constant [1+A, A] matrix (fewer ops than slicing).
         return torch.matmul(out_KNH, _dueling_matrix(self.n_actions, out_KNH.dtype, out_KNH.device))
+
+
+def _have_forward_hooks(modules: Sequence[nn.Module]) -> bool:
+    from torch.nn.modules import module as _module
+
+    if _module._global_forward_hooks or _module._global_forward_pre_hooks:
+        return True
+    return any(m._forward_hooks or m._forward_pre_hooks for m in modules)
 
 
 class _BoundLinear:

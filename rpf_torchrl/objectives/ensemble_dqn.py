@@ -363,7 +363,9 @@ class EnsembleDQNLoss(LossModule):
             cached = self.__dict__["_cache_fast_weights"] = self._build_fast_weights()
         if not cached:
             return None
-        if any(m._forward_hooks or m._forward_pre_hooks for m in cached[0]):
+        from rpf_torchrl.modules.ensemble import _have_forward_hooks
+
+        if _have_forward_hooks(cached[0]):
             return None
         return cached[1:]
 

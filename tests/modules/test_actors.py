@@ -309,3 +309,42 @@ def test_dqn_annealing_and_reproducible():
     torch.manual_seed(11)
     a2 = actor(td.clone())["action"]
     assert torch.equal(a1, a2)
+
+
+# ------------------------------------------------------------------ EnsembleActor direct call
+@pytest.mark.parametrize("factory", ["thompson", "gated", "dqn"])
+def test_actor_direct_call_equals_tensordict_sequential(factory):
+    from tensordict.nn import TensorDictSequential, set_skip_existing
+
+    from rpf_torchrl.modules.actors import EnsembleActor
+
+    torch.manual_seed(0)
+    K = 1 if factory == "dqn" else 4
+    net = EnsembleQNetwork(num_members=K, prior_scale=0.0 if factory == "dqn" else 1.0)
+    actor = {"thompson": make_thompson_actor, "gated": make_gated_actor, "dqn": make_dqn_actor}[factory](net)
+    assert isinstance(actor, EnsembleActor)
+    if factory == "dqn":
+        actor[-1].eps.fill_(0.0)  # greedy: deterministic, so both calls agree
+    plain = TensorDictSequential(*actor.module)
+    gen = torch.Generator().manual_seed(1)
+    batch = (5,)
+    inputs = _td(batch, observation=torch.rand(*batch, 27, generator=gen) * 2 - 1,
+                 ensemble_index=torch.randint(0, K, batch, generator=gen), action_mask=_random_mask(batch, gen))
+    expected = plain(inputs.clone())
+    td = inputs.clone()
+    out = actor(td)
+    assert out is td  # in place, as TensorDictSequential
+    assert set(out.keys(True, True)) == set(expected.keys(True, True))
+    assert (out == expected).all()
+    # keyword call, tensordict_out, set_skip_existing: TensorDictSequential's own path, same values
+    assert torch.equal(actor(inputs.clone(), tensordict_out=inputs.empty())["action"], expected["action"])
+    with set_skip_existing(True):
+        done = expected.clone()
+        done["action"] = torch.full_like(done["action"], 5)
+        assert (actor(done)["action"] == 5).all()  # outputs present: skipped, as TensorDictSequential
+    # a hook on the value module is honoured
+    calls = []
+    handle = actor[0].register_forward_hook(lambda *a: calls.append(1))
+    actor(inputs.clone())
+    assert calls
+    handle.remove()
