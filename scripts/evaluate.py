@@ -31,7 +31,9 @@ def main(argv=None):
 
     path = Path(args.checkpoint)
     if not path.exists():
-        raise SystemExit(f"no checkpoint at {path}")
+        hint = (" (no agent is shipped yet: train one with `make train` and pass outputs/quick/rpf_seed0)"
+                if path == SHIPPED else "")
+        raise SystemExit(f"no checkpoint at {path}{hint}")
     net, cfg = load_agent(path)
     if args.episodes is not None:
         if args.episodes < 1:
