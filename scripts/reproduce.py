@@ -1,6 +1,6 @@
 """Reproduce the paper's experiments: train the sweep, evaluate every final agent, summarise.
 
-    python scripts/reproduce.py train --sweep-dir outputs/paper_runs [--steps 1000000] [--jobs 2]
+    python scripts/reproduce.py train --sweep-dir outputs/paper_runs [--steps 1000000] [--jobs 2] [overrides...]
     python scripts/reproduce.py evaluate --sweep-dir outputs/paper_runs
     python scripts/reproduce.py summarize --sweep-dir outputs/paper_runs --out outputs/paper
 
@@ -28,6 +28,7 @@ def main(argv=None):
     p.add_argument("--agents", default="rpf,dqn", help="train: comma-separated agents")
     p.add_argument("--jobs", type=int, default=2, help="train: parallel jobs (joblib launcher)")
     p.add_argument("--episodes", type=int, default=None, help="evaluate: test episodes (default: 100)")
+    p.add_argument("overrides", nargs="*", help="train: extra Hydra overrides, e.g. training.num_envs=4")
     a = p.parse_args(argv)
     if a.stage == "train":
         cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "-m", "experiment=paper",
@@ -35,6 +36,7 @@ def main(argv=None):
                f"hydra.sweep.dir={a.sweep_dir}", "logger.progress_bar=false"]
         if a.steps is not None:
             cmd.append(f"training.total_steps={a.steps}")
+        cmd += a.overrides
         print(" ".join(cmd), flush=True)
         raise SystemExit(subprocess.call(cmd, cwd=ROOT))
     if a.stage == "evaluate":
