@@ -29,7 +29,7 @@ def main(argv=None):
     p.add_argument("--jobs", type=int, default=2, help="train: parallel jobs (joblib launcher)")
     p.add_argument("--episodes", type=int, default=None, help="evaluate: test episodes (default: 100)")
     p.add_argument("overrides", nargs="*", help="train: extra Hydra overrides, e.g. training.num_envs=4")
-    a = p.parse_args(argv)
+    a = p.parse_intermixed_args(argv)
     if a.stage == "train":
         cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "-m", "experiment=paper",
                f"seed={a.seeds}", f"agent={a.agents}", "hydra/launcher=joblib", f"hydra.launcher.n_jobs={a.jobs}",
