@@ -1,8 +1,10 @@
 """Smoke tests of the entry scripts: train (single run and joblib multirun), evaluate, bench dispatch."""
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -71,6 +73,23 @@ def test_plot_script_on_a_tiny_run(trained_run, tmp_path):
     assert (tmp_path / "fig5_return_success.png").stat().st_size > 1000
     assert (tmp_path / "fig6_cv.png").stat().st_size > 1000
     assert "fig5_return_success.png" in proc.stdout
+
+
+def test_a_killed_run_resumes_to_the_same_metrics(tmp_path):
+    args = ["scripts/train.py", "training=debug", "training.total_steps=1000", "evaluation.interval=500",
+            "evaluation.num_episodes=4", "logger.progress_bar=false", "seed=7"]
+    _run([*args, f"hydra.run.dir={tmp_path / 'full'}"])
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, *args, f"hydra.run.dir={killed}"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while not (killed / "checkpoint" / "state.pt").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL  # it was killed mid-run, not finished
+    assert "\n1000," not in (killed / "metrics.csv").read_text()
+    _run([*args, f"hydra.run.dir={killed}"])  # the same command resumes
+    assert (killed / "metrics.csv").read_text() == (tmp_path / "full" / "metrics.csv").read_text()
 
 
 def test_bench_rejects_unknown_suite():
