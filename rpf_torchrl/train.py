@@ -291,10 +291,12 @@ class Trainer:
             return None
         return get_logger(backend, logger_name=str(self.run_dir), experiment_name="logs", state_dict=state)
 
-    def _log(self, metrics: dict[str, float], step: int) -> None:
+    def _log(self, row: dict[str, Any]) -> None:
+        """Send a metrics row (``step`` and named metrics) to the TorchRL logger."""
         if self.logger is not None:
-            for k, v in metrics.items():
-                self.logger.log_scalar(k, float(v), step=step)
+            for k, v in row.items():
+                if k != "step":
+                    self.logger.log_scalar(k, float(v), step=row["step"])
 
     def evaluate(self) -> dict[str, float]:
         """Evaluate the current greedy policy on the fixed test set (no confidence criterion)."""
@@ -302,7 +304,7 @@ class Trainer:
         row = {"step": self.steps, **{f"eval/{k}": v for k, v in metrics.items()}}
         self.eval_rows.append(row)
         _write_csv_atomic(self.run_dir / "metrics.csv", self.eval_rows)
-        self._log(row | {}, self.steps)
+        self._log(row)
         save_agent(self.run_dir / "agent.pt", self.net, self.cfg, self.steps)
         return row
 
@@ -346,7 +348,7 @@ class Trainer:
             v.clear()
         self.train_rows.append(row)
         _write_csv_atomic(self.run_dir / "train_log.csv", self.train_rows)
-        self._log({k: v for k, v in row.items() if k != "step"}, self.steps)
+        self._log(row)
         return row
 
     def run(self) -> dict[str, Any]:
