@@ -46,7 +46,7 @@ from typing import Any, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
@@ -202,7 +202,7 @@ class BootstrapSampler(Sampler):
             raise TypeError(
                 f"BootstrapSampler needs a TensorDict tensor storage (e.g. LazyTensorStorage), got {type(storage).__name__}"
             )
-        stored = data.get(key, None)
+        stored = _leaf(data, (key,))
         if stored is None:
             raise KeyError(
                 f"storage has no {key!r} entry: fill it through BootstrapReplayBuffer.extend, which draws the masks"
@@ -221,24 +221,57 @@ class BootstrapSampler(Sampler):
             raise RuntimeError("Cannot sample from an empty BootstrapReplayBuffer.")
         K, M = self.num_members, int(batch_size)
         stored = self._stored_masks(storage)
-        C = self.candidates_per_member(M)
-        # Round 1, all members at once: C candidates per member, hits first (stable sort), keep M.
+        C = self._candidates(M)
+        # Round 1, all members at once: C candidates per member; row k keeps its first M hits, in draw
+        # order. ``count`` is the running number of hits along a row (non-decreasing), so the j-th hit
+        # is at the first position where count >= j: one searchsorted for all rows and j = 1..M, then
+        # one gather (no sort, no boolean indexing). The row has >= M hits iff its M-th position is < C.
         cand = torch.randint(n, (K, C), generator=self._rng)
         self.last_num_candidates, self.last_num_rounds, self.last_used_fallback = K * C, 1, False
         if self.packed:
-            # hit value: member k's bit (> 0) or 0; a stable descending sort puts a row's hits first, in
-            # draw order, and the row has >= M hits iff its M-th sorted value is non-zero.
-            hit_bits = stored[cand] & self._member_bits(stored.dtype)
-            values, order = torch.sort(hit_bits, dim=1, descending=True, stable=True)
-            if int(values[:, M - 1].min()) > 0:
-                return cand.gather(1, order[:, :M]), {}
-            hit = hit_bits.to(torch.bool)
+            hit_bits = _take(stored, cand) & self._member_bits(stored.dtype)
+            if self.bits_dtype == torch.int64:  # bit k up to 2**62: count hits as 0 / 1 (no overflow)
+                hit = hit_bits.bool()
+                count, targets = hit.cumsum(1), self._targets(M, None)
+            else:  # a hit of member k is worth 1 << k: count in units of it, one op less
+                hit = None
+                count, targets = hit_bits.cumsum(1), self._targets(M, stored.dtype)
         else:
-            hit = self._hits(stored, cand, torch.arange(K).unsqueeze(1))
-            if int(hit.sum(1).min()) >= M:
-                order = torch.sort(hit.view(torch.uint8), dim=1, descending=True, stable=True).indices[:, :M]
-                return cand.gather(1, order), {}
+            hit = _take(stored, cand * K + self._member_offsets())  # [N, K] bool: entry (i, k) is i * K + k
+            count, targets = hit.cumsum(1), self._targets(M, None)
+        pos = torch.searchsorted(count, targets)
+        if int(pos.max()) < C:  # rows' positions increase: the max is the M-th hits' max
+            return cand.gather(1, pos), {}
+        if hit is None:
+            hit = hit_bits.bool()
         return self._complete_rows(stored, n, M, C, cand, hit), {}
+
+    def _targets(self, batch_size: int, bits_dtype: torch.dtype | None) -> torch.Tensor:
+        # [K, M] int64: j = 1..M per row, times member k's bit (1 << k) for the packed count; cached.
+        cache = self.__dict__.setdefault("_targets_cache", {})
+        key = (batch_size, bits_dtype)
+        targets = cache.get(key)
+        if targets is None:
+            targets = torch.arange(1, batch_size + 1).expand(self.num_members, batch_size)
+            if bits_dtype is not None:
+                targets = targets * self._member_bits(bits_dtype).to(torch.int64)
+            targets = cache[key] = targets.contiguous()
+        return targets
+
+    def _candidates(self, batch_size: int) -> int:
+        # candidates_per_member, cached per batch size (sample() is called with the same M every time)
+        cache = self.__dict__.setdefault("_candidates_cache", {})
+        C = cache.get(batch_size)
+        if C is None:
+            C = cache[batch_size] = self.candidates_per_member(batch_size)
+        return C
+
+    def _member_offsets(self) -> torch.Tensor:
+        # [K, 1]: k, the column of member k in the flat [N * K] bool mask (unpacked format), cached.
+        cache = self.__dict__.get("_member_offsets_cache")
+        if cache is None:
+            cache = self.__dict__["_member_offsets_cache"] = torch.arange(self.num_members).unsqueeze(1)
+        return cache
 
     def _complete_rows(self, stored, n, M, C, cand, hit) -> torch.Tensor:
         # Slow path (rare): rows with fewer than M hits keep their hits, in order, then get more rounds.
@@ -451,33 +484,62 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         return self._decode_masks(data), info
 
     def _lean_sample(self, batch_size: int) -> tuple[TensorDictBase, dict]:
-        # Lean path: one index_select per (selected) stored leaf on the flat [K*M] index, viewed as
-        # [K, M], assembled into a TensorDict directly. TorchRL's generic path (advanced indexing of
+        # Lean path: one gather per (selected) stored leaf with the [K, M] index (see _gather_rows),
+        # assembled into a TensorDict directly. TorchRL's generic path (advanced indexing of
         # the whole TensorDict with a 2-D index, collate, info handling) costs several times more;
-        # it is kept for the features _lean() excludes.
+        # it is kept for the features _lean() excludes. With sample_keys, the keys' paths are
+        # resolved once (cached per key list) and the leaves are read straight from the storage's
+        # (nested) TensorDict each call, so a storage whose leaves were replaced (loads, ...) is read
+        # correctly.
         with self._replay_lock, self._write_lock:
             index, info = self._sampler.sample(self._storage, batch_size)
             info["index"] = index
             K, M = index.shape
-            flat = index.reshape(-1)
+            flat = index.view(-1)
             stored = self._storage._storage
-            keys = self._sample_key_selection()
-            if keys is None:
+            paths = self._sample_paths()
+            if paths is None:
                 leaves = list(stored.items(include_nested=True, leaves_only=True))
             else:
-                leaves = [(key, stored.get(key, None)) for key in keys]
+                leaves = [(path, _leaf(stored, path)) for path in paths]
             tree: dict = {}
+            views: dict = {}
+            decode = None
             for key, value in leaves:
                 if value is None:
                     continue
                 key = (key,) if isinstance(key, str) else key
+                out = _gather_rows(value, index, flat, views)
+                if key == (BITS_KEY,) and self._sampler.packed:
+                    decode = out
+                    continue
                 node = tree
                 for part in key[:-1]:
                     node = node.setdefault(part, {})
-                node[key[-1]] = value.index_select(0, flat).view(K, M, *value.shape[1:])
+                node[key[-1]] = out
         tree["index"] = index
+        if decode is not None:  # member-aligned [K, M] packed ints -> bootstrap_mask [K, M, K] bool
+            tree[MASK_KEY] = self._sampler.decode(decode)
         data = _tensordict_from_tree(tree, torch.Size([K, M]), stored.device)
-        return self._decode_masks(data), info
+        return data, info
+
+    def _sample_paths(self) -> list | None:
+        # sample_keys as tuple paths (bootstrap_mask -> the storage's mask key), cached per key list;
+        # sample_keys is a public attribute, so the cache is checked against its current value.
+        keys = self.sample_keys
+        if keys is None:
+            return None
+        cache = self.__dict__.get("_sample_paths_cache")
+        if cache is not None and cache[0] == keys:
+            return cache[1]
+        paths = []
+        for key in self._sample_key_selection():
+            key = unravel_key(key)
+            path = (key,) if isinstance(key, str) else key
+            if path not in paths:
+                paths.append(path)
+        self.__dict__["_sample_paths_cache"] = (list(keys), paths)
+        return paths
 
     def _drop_timeouts(self, data: TensorDictBase) -> TensorDictBase:
         """Remove ``truncated & ~terminated`` rows, vectorised (one boolean index over the batch)."""
@@ -526,6 +588,45 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             f"{type(self).__name__}(size={len(self)}, capacity={self.capacity}, num_members={self.num_members}, "
             f"p_add={self.p_add}, batch_size={self.batch_size}, drop_truncated={self.drop_truncated})"
         )
+
+
+def _take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    # values.view(-1)[index], shaped like index: torch.take (one op) on a contiguous tensor.
+    if values.is_contiguous():
+        return values.take(index)
+    return values.reshape(-1)[index]
+
+
+def _gather_rows(value: torch.Tensor, index: torch.Tensor, flat: torch.Tensor, views: dict) -> torch.Tensor:
+    # value[index] for a storage leaf ``value`` [N, *S] and an index [K, M] (``flat`` its [K * M] view):
+    # [K, M, *S], by the single op with the least fixed cost for the leaf's shape (the rows are few,
+    # the fixed per-op cost is a large part of the gather). All are the same copy of the same rows.
+    # ``views``: the index viewed as [K, M, 1, ...], per trailing shape, shared by the call's leaves.
+    if value.is_contiguous():
+        if value.dim() == 1:
+            return value.take(index)
+        if value.numel() == value.shape[0]:  # [N, 1, ...]: one element per row
+            trailing = value.shape[1:]
+            view = views.get(trailing)
+            if view is None:
+                view = views[trailing] = index.view(*index.shape, *trailing)
+            return value.take(view)
+        if value.dim() == 2:  # [N, D]: embedding lookup = index_select(0) + view, in one call
+            return torch.embedding(value, index)
+    return value.index_select(0, flat).view(*index.shape, *value.shape[1:])
+
+
+def _leaf(td: TensorDictBase, path: tuple):
+    # td.get(path, None), straight from the plain TensorDicts' own dicts (what TensorDict.get returns
+    # for them, minus its key handling, which costs more than the gather of a small leaf).
+    node = td
+    for part in path:
+        if type(node) is not TensorDict:
+            return td.get(path, None)
+        node = node._tensordict.get(part)
+        if node is None:
+            return None
+    return node
 
 
 def _tensordict_from_tree(tree: dict, batch_size: torch.Size, device) -> TensorDictBase:

@@ -365,3 +365,27 @@ def test_a_sampled_batch_can_be_stored_again_with_fresh_masks():
     index = rb.extend(batch)
     assert index.shape == (4,) and len(rb) == 24
     assert "bootstrap_mask" not in rb.storage._storage.keys()  # K <= 63: only the packed entry
+
+
+@pytest.mark.parametrize("K", [10, 20, 40, 70])  # int16 / int32 / int64 bit-packed masks, bool masks
+def test_each_row_is_the_first_hits_of_its_candidate_stream(K):
+    # The sampled row k is exactly the first M candidates (in draw order) that are in member k's
+    # subset, from the K x C uniform candidates of the sampler's generator: rejection sampling, so
+    # i.i.d. uniform on the subset. Checked against a plain per-row reference on the same candidates.
+    M = 16
+    rb = BootstrapReplayBuffer(capacity=2000, num_members=K, p_add=0.5, batch_size=M, seed=15)
+    rb.extend(transitions(1500))
+    sampler, mask = rb.sampler, stored_mask(rb)
+    C = sampler.candidates_per_member(M)
+    checked = 0
+    for _ in range(30):
+        state = sampler._rng.get_state()
+        index = rb.sample()["index"]
+        if sampler.last_num_rounds > 1:
+            continue
+        cand = torch.randint(len(rb), (K, C), generator=torch.Generator().set_state(state))
+        for k in range(K):
+            hits = cand[k][mask[cand[k], k]]
+            assert torch.equal(index[k], hits[:M])
+        checked += 1
+    assert checked >= 25
