@@ -109,7 +109,6 @@ class TrainingConfig:
     resume: bool = True
     stop_after_steps: Optional[int] = None
     num_threads: int = 1
-    device: str = "cpu"
 
     def __post_init__(self) -> None:
         _check(self.total_steps >= 1, "training.total_steps", self.total_steps, "[1, inf)")

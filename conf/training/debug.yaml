@@ -13,4 +13,3 @@ checkpoint_interval: 200   # steps between checkpoints
 resume: true               # continue from an existing checkpoint
 stop_after_steps: null     # stop early as if killed (tests)
 num_threads: 1             # torch threads
-device: cpu                # torch device

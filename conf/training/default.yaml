@@ -13,4 +13,3 @@ checkpoint_interval: 100000  # steps between checkpoints (multiple of num_envs*s
 resume: true               # continue from the run folder's checkpoint if there is one
 stop_after_steps: null     # stop (as if killed) after this many steps, without a final checkpoint; for tests
 num_threads: 1             # torch intra-op threads per run (a multirun of 2 jobs uses both cores)
-device: cpu                # torch device of networks and updates
