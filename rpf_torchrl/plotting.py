@@ -266,7 +266,10 @@ def plot_cv(sweep: Sweep, out: str | os.PathLike, agent: str = "rpf", cv_safe: f
     ax.axhline(cv_safe, color="k", ls="--", lw=1, label=f"$c_\\mathrm{{v}}^\\mathrm{{safe}}={cv_safe:g}$")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("$c_\\mathrm{v}$ of the chosen action [-]")
-    ax.set_ylim(bottom=0)
+    if np.nanmax(mean["eval/cv_p99"]) > 20 * cv_safe:  # early training: c_v spans decades
+        ax.set_yscale("log")
+    else:
+        ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small", loc="upper right")
     ax.set_title(f"{_label(agent)}: $c_\\mathrm{{v}}$ in the test episodes (paper Fig. 6)\n"
