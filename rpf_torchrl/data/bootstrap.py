@@ -30,6 +30,22 @@ K > 63), ``index`` (TorchRL's storage index).
 (e.g. ``observation`` ``[K, M, 27]``), ``bootstrap_mask`` ``[K, M, K]`` and ``index`` ``[K, M]``
 (int64 storage indices).
 
+Packed sample cache (optional, only with ``sample_keys``): :meth:`~BootstrapReplayBuffer.sample` of a
+large buffer is dominated by one scattered gather per returned key. With ``sample_keys`` the buffer
+therefore keeps, by default, a byte-exact *copy* of those keys' rows side by side in one contiguous
+``[capacity, D]`` buffer (:class:`_PackedRows`; each field's raw bytes, no value conversion), so that a
+sample is ONE row gather plus a view per key; the indices, values and dtypes returned are exactly those
+of the generic path (the returned tensors are views of one ``[K, M, D]`` block instead of separate
+contiguous tensors). It costs ``D`` bytes per storage slot: for the loss keys (``observation``,
+``action``, ``("next", ...)`` observation / action_mask / reward / done / terminated) D = 240 bytes,
+i.e. about 120 MB at the paper's capacity of 500k, on top of the transitions themselves. It is a cache,
+not part of the replay memory: the paper's "negligible memory beyond a plain buffer" is about the
+bootstrap masks (2 bytes per transition), which is unchanged, and the cache is off without
+``sample_keys`` or with ``packed_cache=False``. It is kept in sync by :meth:`~BootstrapReplayBuffer.extend`
+and :meth:`~BootstrapReplayBuffer.set_bootstrap_mask`, and rebuilt (once, O(N)) whenever a cached
+storage leaf was replaced or written any other way (``loads``, ``load_state_dict``, direct storage
+writes: detected through the tensors' identities and version counters); it is never saved.
+
 Reproducibility: two ``torch.Generator`` s, both derived from ``seed`` — the buffer's generator
 (TorchRL's ``generator=``, used by the sampler) and the sampler's mask generator. Neither touches the
 global RNG. Both states are saved by :meth:`~torchrl.data.ReplayBuffer.dumps` /
@@ -40,6 +56,7 @@ original would have.
 from __future__ import annotations
 
 import math
+import mmap
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Sequence
@@ -363,7 +380,13 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             Defaults ``("next", "truncated")``, ``("next", "terminated")``.
         sample_keys (list of NestedKey, optional): keys :meth:`sample` returns (plus ``index``);
             ``None`` (default) returns every stored key. Everything is stored either way; restricting
-            the sample to what the loss reads (``loss.in_keys``) saves memory traffic per update.
+            the sample to what the loss reads (``loss.in_keys``) saves memory traffic per update, and
+            (by default) turns on the packed sample cache, see ``packed_cache``.
+        packed_cache (bool, optional): keep the packed copy of the ``sample_keys`` rows that makes
+            :meth:`sample` one gather (module docstring, "Packed sample cache"). ``None`` (default): on
+            with ``sample_keys`` for an in-memory storage (not memory-mapped or shared between
+            processes, whose writes this process would not see); ``True``: on with ``sample_keys`` for
+            any TensorDict tensor storage; ``False``: off. Never changes what :meth:`sample` returns.
         storage (Storage, optional): replaces the default ``LazyTensorStorage(capacity)`` (must be a
             TensorDict tensor storage, e.g. ``LazyMemmapStorage``).
         **kwargs: forwarded to :class:`~torchrl.data.TensorDictReplayBuffer` (e.g. ``transform``).
@@ -393,9 +416,12 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         truncated_key: NestedKey = ("next", "truncated"),
         terminated_key: NestedKey = ("next", "terminated"),
         sample_keys: Sequence[NestedKey] | None = None,
+        packed_cache: bool | None = None,
         storage: Storage | None = None,
         **kwargs,
     ) -> None:
+        if packed_cache is not None and not isinstance(packed_cache, bool):
+            raise ValueError(f"packed_cache must be None, True or False, got {packed_cache!r}")
         capacity = _check_int("capacity", capacity, 1)
         num_members = _check_int("num_members", num_members, 1)
         p_add = _check_p_add(p_add)
@@ -416,6 +442,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         self.truncated_key = truncated_key
         self.terminated_key = terminated_key
         self.sample_keys = None if sample_keys is None else list(dict.fromkeys(sample_keys))
+        self.packed_cache = packed_cache
         sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed)
         self._storage_mask_key = sampler.storage_key
         super().__init__(
@@ -434,7 +461,13 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
     def set_bootstrap_mask(self, index: torch.Tensor, mask: torch.Tensor) -> None:
         """Overwrite the masks of stored transitions ``index`` with ``mask`` ``[*index.shape, K]`` bool."""
         stored = self._sampler._stored_masks(self._storage)
+        packed = self._packed_in_sync()
         stored[index] = self._sampler.encode(mask)
+        # any other index (a slice, ...): the cache no longer matches and is rebuilt at the next sample
+        tensor = isinstance(index, torch.Tensor)
+        if packed is not None and tensor and (index.dtype != torch.bool or index.dim() == 1):
+            rows = index.nonzero().view(-1) if index.dtype == torch.bool else index.reshape(-1).to(torch.long)
+            self._packed_after_write(packed, rows)
 
     def _sample_key_selection(self) -> list | None:
         if self.sample_keys is None:
@@ -490,7 +523,9 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         # it is kept for the features _lean() excludes. With sample_keys, the keys' paths are
         # resolved once (cached per key list) and the leaves are read straight from the storage's
         # (nested) TensorDict each call, so a storage whose leaves were replaced (loads, ...) is read
-        # correctly.
+        # correctly. With sample_keys and the packed cache (_PackedRows, see the module docstring) the
+        # per-leaf gathers are replaced by one gather of the packed rows and a view per key: the same
+        # index, the same values.
         with self._replay_lock, self._write_lock:
             index, info = self._sampler.sample(self._storage, batch_size)
             info["index"] = index
@@ -498,13 +533,20 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             flat = index.view(-1)
             stored = self._storage._storage
             paths = self._sample_paths()
-            if paths is None:
+            packed = None if paths is None or self.packed_cache is False else self._packed_rows(stored, paths)
+            if packed is not None:
+                tree, decode = packed.gather(index), None
+                if BITS_KEY in tree and self._sampler.packed:
+                    decode = tree.pop(BITS_KEY)
+                leaves = ()
+            elif paths is None:
                 leaves = list(stored.items(include_nested=True, leaves_only=True))
             else:
                 leaves = [(path, _leaf(stored, path)) for path in paths]
-            tree: dict = {}
+            if packed is None:
+                tree: dict = {}
+                decode = None
             views: dict = {}
-            decode = None
             for key, value in leaves:
                 if value is None:
                     continue
@@ -541,6 +583,36 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         self.__dict__["_sample_paths_cache"] = (list(keys), paths)
         return paths
 
+    def _packed_rows(self, stored: TensorDictBase, paths: list) -> "_PackedRows | None":
+        # The packed cache of ``paths``, (re)built if missing or stale; None if it cannot be used.
+        leaves = tuple(_leaf(stored, path) for path in paths)
+        packed = self.__dict__.get("_packed_rows_cache")
+        if packed is not None and packed.paths is paths and packed.matches(leaves):
+            return packed if packed.usable else None
+        packed = _PackedRows(paths, leaves, len(self._storage), strict=self.packed_cache is None)
+        self.__dict__["_packed_rows_cache"] = packed
+        return packed if packed.usable else None
+
+    def _packed_in_sync(self) -> "_PackedRows | None":
+        # The packed cache, if it exists and matches the storage now (checked before a write).
+        packed = self.__dict__.get("_packed_rows_cache")
+        if packed is None or not packed.usable or self.packed_cache is False:
+            return None
+        stored = getattr(self._storage, "_storage", None)
+        if not isinstance(stored, TensorDictBase):
+            return None
+        if packed.paths is not self._sample_paths():
+            return None
+        if not packed.matches(tuple(_leaf(stored, path) for path in packed.paths)):
+            return None
+        return packed
+
+    def _packed_after_write(self, packed: "_PackedRows", index: torch.Tensor) -> None:
+        # After a write of storage rows ``index`` to a storage the cache matched: copy those rows in.
+        leaves = tuple(_leaf(self._storage._storage, path) for path in packed.paths)
+        if not packed.write(leaves, index):
+            self.__dict__.pop("_packed_rows_cache", None)  # leaves replaced: rebuilt at the next sample
+
     def _drop_timeouts(self, data: TensorDictBase) -> TensorDictBase:
         """Remove ``truncated & ~terminated`` rows, vectorised (one boolean index over the batch)."""
         truncated = data.get(self.truncated_key, None)
@@ -576,18 +648,183 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         # shallow copy: our keys never land in the caller's td; a mask from an earlier sample is dropped
         data = data.exclude(MASK_KEY, BITS_KEY)
         data.set(self._sampler.storage_key, self._sampler.encode(self._sampler.draw_masks(n)))
-        return super().extend(data, update_priority=False)
+        packed = self._packed_in_sync()
+        index = super().extend(data, update_priority=False)
+        if packed is not None:
+            self._packed_after_write(packed, index.reshape(-1))
+        return index
 
     def add(self, data: TensorDictBase) -> int:
         """Store one transition (batch ``[]``); same rules as :meth:`extend`. Returns its index or -1 if dropped."""
         index = self.extend(data.unsqueeze(0))
         return int(index[0]) if index.numel() else -1
 
+    def __getstate__(self) -> dict[str, Any]:
+        # the packed cache is derived data: never pickled (rebuilt at the first sample)
+        state = super().__getstate__()
+        state.pop("_packed_rows_cache", None)
+        return state
+
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(size={len(self)}, capacity={self.capacity}, num_members={self.num_members}, "
             f"p_add={self.p_add}, batch_size={self.batch_size}, drop_truncated={self.drop_truncated})"
         )
+
+
+class _PackedRows:
+    """Byte-exact packed copy of some storage leaves' rows: one ``[capacity, D]`` buffer, one gather a sample.
+
+    Field ``f`` (a leaf ``[capacity, *S]`` of any fixed-size dtype) occupies bytes ``[off_f, off_f +
+    nbytes_f)`` of every row, its raw bytes (no conversion: every dtype and value is kept exactly).
+    Fields are laid out by decreasing item size, so each starts at a multiple of its item size, and
+    the row is padded to a multiple of 8 bytes; the buffer is int64 ``[capacity, D / 8]`` (an integer
+    type: the copy is bit-exact). :meth:`gather` copies the ``K * M`` sampled rows with one
+    ``torch.embedding`` (an index_select over rows, shaped like the index) and returns each field as a
+    view ``[K, M, *S]`` of its bytes, reinterpreted (``Tensor.view(dtype)``) as the leaf's dtype, so the
+    values are those of ``leaf[index]`` exactly.
+
+    Staleness: the leaves' identities and version counters (``Tensor._version``, bumped by every
+    in-place write) are recorded whenever the buffer is brought up to date; :meth:`matches` compares them.
+    """
+
+    CHUNK = 1 << 16  # rows per step of the initial build (bounds its temporary memory)
+
+    def __init__(self, paths: list, leaves: tuple, n: int, *, strict: bool) -> None:
+        self.paths = paths
+        self.leaves = leaves
+        self.versions = None
+        self.usable = self._layout(leaves, strict)
+        if self.usable:
+            capacity = self.capacity
+            self.buffer = _empty_rows(capacity, self.row_bytes // 8)
+            self.bytes = self.buffer.view(torch.uint8)
+            for start in range(0, n, self.CHUNK):
+                self._copy_rows(leaves, start, min(n, start + self.CHUNK))
+        self.versions = self._versions(leaves)
+
+    @staticmethod
+    def _versions(leaves: tuple):
+        try:
+            return tuple(-1 if leaf is None else leaf._version for leaf in leaves)
+        except RuntimeError:  # inference tensors have no version counter: the cache cannot track them
+            return None
+
+    def _layout(self, leaves: tuple, strict: bool) -> bool:
+        present = [(i, leaf) for i, leaf in enumerate(leaves) if leaf is not None]
+        if not present or self._versions(leaves) is None:
+            return False
+        capacity = present[0][1].shape[0]
+        for _, leaf in present:
+            if (
+                type(leaf) is not torch.Tensor
+                and (strict or not isinstance(leaf, torch.Tensor))  # MemoryMappedTensor: not in auto mode
+                or leaf.dim() == 0
+                or leaf.shape[0] != capacity
+                or leaf.device.type != "cpu"
+                or leaf.is_complex()
+                or leaf.layout != torch.strided
+                or leaf.requires_grad
+                or (strict and leaf.is_shared())
+            ):
+                return False
+        self.capacity = capacity
+        # decreasing item size: every field starts at a multiple of its own item size
+        order = sorted(present, key=lambda p: -p[1].element_size())
+        offset, places = 0, {}
+        for i, leaf in order:
+            nbytes = leaf[0].numel() * leaf.element_size()
+            places[i] = (offset, nbytes)
+            offset += nbytes
+        self.row_bytes = max(8, -(-offset // 8) * 8)
+        # (path, byte offset, bytes, dtype, trailing shape, item offset, items), in ``paths`` order
+        self.fields = []
+        for i, leaf in present:
+            offset, nbytes = places[i]
+            size = leaf.element_size()
+            shape = tuple(leaf.shape[1:])
+            self.fields.append((self.paths[i], offset, nbytes, leaf.dtype, shape, offset // size, nbytes // size))
+        # (position in ``leaves``, byte offset, bytes), in row order, for writing
+        self.layout = sorted(((i, *places[i]) for i, _ in present), key=lambda f: f[1])
+        return True
+
+    def _copy_rows(self, leaves: tuple, start: int, stop: int) -> None:
+        # buffer rows [start, stop) <- the fields' bytes of storage rows [start, stop), field by field
+        n = stop - start
+        rows = self.bytes[start:stop]
+        for i, offset, nbytes in self.layout:
+            values = leaves[i][start:stop].reshape(n, -1).contiguous()
+            rows[:, offset : offset + nbytes].copy_(values.view(torch.uint8))
+
+    def _pack(self, leaves: tuple, index: torch.Tensor) -> torch.Tensor:
+        # [n, row_bytes] uint8: the fields' bytes of storage rows ``index``
+        n = index.numel()
+        parts = [leaves[i].index_select(0, index).reshape(n, -1).view(torch.uint8) for i, _, _ in self.layout]
+        place = self.layout[-1][1] + self.layout[-1][2]
+        if place < self.row_bytes:
+            parts.append(torch.zeros(n, self.row_bytes - place, dtype=torch.uint8))
+        return torch.cat(parts, dim=1)
+
+    def matches(self, leaves: tuple) -> bool:
+        if self.versions is None:
+            return False
+        for leaf, mine, version in zip(leaves, self.leaves, self.versions):
+            if leaf is not mine or (leaf is not None and leaf._version != version):
+                return False
+        return True
+
+    def write(self, leaves: tuple, index: torch.Tensor) -> bool:
+        # Copy storage rows ``index`` in after a write; False if the leaves were replaced (rebuild).
+        if any(a is not b for a, b in zip(leaves, self.leaves)):
+            return False
+        n = index.numel()
+        if n:
+            index = index.to(torch.long)
+            start = int(index[0])
+            if start + n - 1 == int(index[-1]) and torch.equal(index, torch.arange(start, start + n)):
+                self._copy_rows(leaves, start, start + n)  # the usual case: one run of the circular writer
+            else:
+                self.bytes.index_copy_(0, index, self._pack(leaves, index))
+        self.versions = self._versions(leaves)
+        return self.versions is not None
+
+    def gather(self, index: torch.Tensor) -> dict:
+        # {path: leaf[index]} as a nested dict of views of one [K, M, row_bytes] gather
+        K, M = index.shape
+        rows = torch.embedding(self.buffer, index)  # [K, M, row_bytes // 8] int64: one op for the whole gather
+        typed = {torch.int64: rows}
+        tree: dict = {}
+        for path, _, _, dtype, shape, start, items in self.fields:
+            # the [K, M, row_bytes // itemsize] typed view of the rows, shared by the fields of one dtype
+            view = typed.get(dtype)
+            if view is None:
+                view = typed[dtype] = rows.view(dtype)
+            if not shape:  # [K, M]
+                out = view[..., start]
+            elif len(shape) == 1:  # [K, M, items]
+                out = view[..., start : start + items]
+            else:
+                out = view[..., start : start + items].view(K, M, *shape)
+            node = tree
+            for part in path[:-1]:
+                node = node.setdefault(part, {})
+            node[path[-1]] = out
+        return tree
+
+
+def _empty_rows(rows: int, words: int) -> torch.Tensor:
+    # [rows, words] int64 (zeros), for the packed cache. A large one is an anonymous mapping advised to
+    # use transparent huge pages where the OS has them: the sampled rows are scattered over the whole
+    # buffer, so with 4 KiB pages nearly every row is also a TLB miss (about 15 % of a cold gather).
+    nbytes = rows * words * 8
+    if nbytes >= 1 << 22:
+        try:
+            buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+            buf.madvise(mmap.MADV_HUGEPAGE)
+            return torch.frombuffer(buf, dtype=torch.int64).view(rows, words)  # keeps ``buf`` alive
+        except (AttributeError, OSError, ValueError):  # no mmap flags / madvise / THP here
+            pass
+    return torch.zeros(rows, words, dtype=torch.int64)
 
 
 def _take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

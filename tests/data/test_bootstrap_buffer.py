@@ -389,3 +389,161 @@ def test_each_row_is_the_first_hits_of_its_candidate_stream(K):
             assert torch.equal(index[k], hits[:M])
         checked += 1
     assert checked >= 25
+
+
+# ------------------------------------------------------------------ packed sample cache
+LOSS_LIKE_KEYS = [
+    "observation", "action",
+    ("next", "observation"), ("next", "action_mask"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
+]
+
+
+def assert_same_batch(x, y):
+    assert x.batch_size == y.batch_size
+    assert list(x.keys(True, True)) == list(y.keys(True, True))
+    for key in x.keys(True, True):
+        a, b = x[key], y[key]
+        assert a.dtype == b.dtype and a.shape == b.shape, key
+        assert torch.equal(a, b), key
+
+
+def packed_cache_of(rb):
+    return rb.__dict__.get("_packed_rows_cache")
+
+
+@pytest.mark.parametrize("K", [5, 20, 70])
+@pytest.mark.parametrize("with_mask", [False, True])
+def test_packed_cache_returns_exactly_the_generic_path(K, with_mask):
+    keys = LOSS_LIKE_KEYS + (["bootstrap_mask"] if with_mask else [])
+
+    def make(packed):
+        return BootstrapReplayBuffer(capacity=120, num_members=K, batch_size=16, seed=3, sample_keys=keys,
+                                     packed_cache=packed)
+
+    a, b = make(None), make(False)
+    for step in range(6):  # wraps the circular storage (capacity 120) several times
+        for rb in (a, b):
+            rb.extend(transitions(50, start=50 * step))
+        for _ in range(2):
+            x, y = a.sample(), b.sample()
+            assert_same_batch(x, y)
+        assert packed_cache_of(a) is not None and packed_cache_of(a).usable
+        assert packed_cache_of(b) is None
+    # the mask written through set_bootstrap_mask is seen by the cache
+    idx = torch.arange(0, 120, 3)
+    new = torch.zeros(idx.numel(), K, dtype=torch.bool)
+    new[:, 0] = True
+    for rb in (a, b):
+        rb.set_bootstrap_mask(idx, new)
+    for _ in range(3):
+        assert_same_batch(a.sample(), b.sample())
+
+
+def test_packed_cache_built_when_sample_keys_set_later_and_follows_their_changes():
+    a = BootstrapReplayBuffer(capacity=300, num_members=4, batch_size=8, seed=5)
+    b = BootstrapReplayBuffer(capacity=300, num_members=4, batch_size=8, seed=5, packed_cache=False)
+    for rb in (a, b):
+        rb.extend(transitions(250))
+    assert_same_batch(a.sample(), b.sample())  # no sample_keys: generic path, no cache
+    assert packed_cache_of(a) is None
+    for keys in (LOSS_LIKE_KEYS, ["observation", ("collector", "traj_ids"), "ensemble_index"], LOSS_LIKE_KEYS[:2]):
+        a.sample_keys = b.sample_keys = list(keys)
+        for _ in range(2):
+            assert_same_batch(a.sample(), b.sample())
+            for rb in (a, b):
+                rb.extend(transitions(40, start=1000))
+        assert packed_cache_of(a).usable
+
+
+def test_packed_cache_is_bit_exact_for_any_dtype_and_value():
+    n = 64
+    td = transitions(n)
+    td["action"] = torch.arange(n, dtype=torch.int64) + 2**53 + 1  # not representable in float32
+    td["observation"][:, 1] = float("nan")
+    td["observation"][:, 2] = -0.0
+    td["observation"][:, 3] = 1e-45  # a denormal
+    td["wide"] = torch.randn(n, 2, 3, dtype=torch.float64)
+    td["small"] = torch.randint(-100, 100, (n, 3), dtype=torch.int8)
+    keys = ["observation", "action", "wide", "small", ("next", "done")]
+    a = BootstrapReplayBuffer(capacity=100, num_members=3, batch_size=8, seed=2, sample_keys=keys)
+    b = BootstrapReplayBuffer(
+        capacity=100, num_members=3, batch_size=8, seed=2, sample_keys=keys, packed_cache=False
+    )
+    for rb in (a, b):
+        rb.extend(td)
+    for _ in range(3):
+        x, y = a.sample(), b.sample()
+        assert packed_cache_of(a).usable
+        for key in keys:
+            u, v = x[key], y[key]
+            assert u.dtype == v.dtype and u.shape == v.shape
+            assert torch.equal(u.contiguous().view(torch.uint8), v.contiguous().view(torch.uint8)), key
+
+
+@pytest.mark.parametrize("mode", ["dumps", "state_dict"])
+def test_packed_cache_save_restore_continues_identically(tmp_path, mode):
+    def make(seed, packed=None):
+        return BootstrapReplayBuffer(capacity=300, num_members=3, batch_size=8, seed=seed,
+                                     sample_keys=LOSS_LIKE_KEYS, packed_cache=packed)
+
+    rb = make(9, packed=False)
+    rb.extend(transitions(200))
+    for _ in range(3):
+        rb.sample()
+    restored = make(1234)
+    restored.extend(transitions(250, start=5000))  # other data, with a cache built for it
+    restored.sample()
+    assert packed_cache_of(restored).usable
+    if mode == "dumps":
+        rb.dumps(tmp_path / "rb")
+        restored.loads(tmp_path / "rb")
+    else:
+        restored.load_state_dict(rb.state_dict())
+    for step in range(4):
+        assert_same_batch(rb.sample(), restored.sample())
+        ia = rb.extend(transitions(60, start=1000 + 60 * step))
+        ib = restored.extend(transitions(60, start=1000 + 60 * step))
+        assert torch.equal(ia, ib)
+    # the cache itself is not saved: the saved state is the same with or without it
+    assert set(rb.state_dict()) == set(restored.state_dict())
+
+
+def test_packed_cache_sees_direct_storage_writes():
+    a = BootstrapReplayBuffer(capacity=50, num_members=2, batch_size=64, seed=1, sample_keys=["observation"])
+    a.extend(transitions(50))
+    a.sample()
+    a.storage._storage["observation"][:] = 7.0  # bypasses extend: detected by the version counter
+    assert bool((a.sample()["observation"] == 7.0).all())
+
+
+def test_packed_cache_auto_is_off_for_memmap_storage(tmp_path):
+    from torchrl.data import LazyMemmapStorage
+
+    def make(packed):
+        storage = LazyMemmapStorage(100, scratch_dir=tmp_path / str(packed))
+        return BootstrapReplayBuffer(capacity=100, num_members=3, batch_size=8, seed=4, sample_keys=LOSS_LIKE_KEYS,
+                                     storage=storage, packed_cache=packed)
+
+    auto, forced, off = make(None), make(True), make(False)
+    for rb in (auto, forced, off):
+        rb.extend(transitions(80))
+    for _ in range(2):
+        x, y, z = auto.sample(), forced.sample(), off.sample()
+        assert_same_batch(x, z)
+        assert_same_batch(y, z)
+    assert not packed_cache_of(auto).usable and packed_cache_of(forced).usable
+    with pytest.raises(ValueError, match="packed_cache"):
+        BootstrapReplayBuffer(capacity=10, packed_cache=1)
+
+
+def test_packed_cache_is_not_pickled_and_is_rebuilt():
+    import pickle
+
+    a = BootstrapReplayBuffer(capacity=100, num_members=3, batch_size=8, seed=6, sample_keys=LOSS_LIKE_KEYS)
+    a.extend(transitions(90))
+    a.sample()
+    assert "_packed_rows_cache" not in a.__getstate__()
+    b = pickle.loads(pickle.dumps(a))
+    assert packed_cache_of(b) is None
+    assert_same_batch(a.sample(), b.sample())
+    assert packed_cache_of(b).usable
