@@ -51,7 +51,7 @@ from rpf_torchrl.modules import (
     make_ensemble_value_module,
     make_thompson_actor,
 )
-from rpf_torchrl.objectives import make_loss_and_updater
+from rpf_torchrl.objectives import make_loss_and_updater, update_step
 
 #: What the replay buffer stores of each transition (the actors' Q-values and c_v are not kept).
 REPLAY_KEYS = (
@@ -310,12 +310,7 @@ class Trainer:
 
     def _update(self, n: int) -> None:
         for _ in range(n):
-            batch = self.buffer.sample()
-            loss_td = self.loss(batch)
-            self.optim.zero_grad(set_to_none=True)
-            loss_td["loss"].backward()
-            self.optim.step()
-            self.updater.step()
+            loss_td = update_step(self.buffer, self.loss, self.optim, self.updater)
             self.updates += 1
         if n:
             self._window["loss"].append(float(loss_td["loss"].detach()))

@@ -32,7 +32,7 @@ from tensordict import TensorDict
 
 from rpf_torchrl.data import BootstrapReplayBuffer
 from rpf_torchrl.modules import EnsembleQNetwork
-from rpf_torchrl.objectives import make_loss_and_updater
+from rpf_torchrl.objectives import make_loss_and_updater, update_step
 
 OBS_DIM, N_ACTIONS = 27, 6
 
@@ -92,12 +92,7 @@ class _Agent:
         self.rb = rb
 
     def update(self) -> None:
-        batch = self.rb.sample()
-        out = self.loss(batch)
-        self.optim.zero_grad(set_to_none=True)
-        out["loss"].backward()
-        self.optim.step()
-        self.updater.step()
+        update_step(self.rb, self.loss, self.optim, self.updater)
 
 
 def _time(fn: Callable[[], object]) -> float:

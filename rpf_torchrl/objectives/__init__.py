@@ -5,6 +5,7 @@ from rpf_torchrl.objectives.ensemble_dqn import (
     make_ensemble_dqn_loss,
     make_loss_and_updater,
     make_optimizer,
+    update_step,
 )
 
-__all__ = ["EnsembleDQNLoss", "make_ensemble_dqn_loss", "make_loss_and_updater", "make_optimizer"]
+__all__ = ["EnsembleDQNLoss", "make_ensemble_dqn_loss", "make_loss_and_updater", "make_optimizer", "update_step"]

@@ -488,3 +488,15 @@ def make_loss_and_updater(
     )
     updater = HardUpdate(loss, value_network_update_interval=target_update_interval - 1)
     return loss, updater, make_optimizer(loss, lr=lr)
+
+
+def update_step(buffer, loss: LossModule, optim: torch.optim.Optimizer, updater: HardUpdate) -> TensorDictBase:
+    """One gradient update of every member (Algorithm 1's inner loop, batched over K): sample a
+    member-aligned batch from ``buffer``, compute ``loss``, backward, ``optim.step()``, ``updater.step()``.
+    Returns the loss TensorDict."""
+    loss_td = loss(buffer.sample())
+    optim.zero_grad(set_to_none=True)
+    loss_td["loss"].backward()
+    optim.step()
+    updater.step()
+    return loss_td
