@@ -200,8 +200,8 @@ def to_config(cfg: DictConfig | Config) -> Config:
     if isinstance(cfg, Config):
         return cfg
     obj = OmegaConf.to_object(cfg)
-    if not isinstance(obj, Config):  # composed without the schema (e.g. a plain yaml)
-        obj = Config(**{k: v for k, v in obj.items() if k in Config.__dataclass_fields__})
+    if not isinstance(obj, Config):
+        raise TypeError(f"expected a config composed on the 'base_config' schema, got {type(obj).__name__}")
     return obj
 
 
