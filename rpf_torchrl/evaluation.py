@@ -30,7 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from rpf_torchrl.config import AgentConfig, Config, EvaluationConfig, NetworkConfig
+from rpf_torchrl.config import AgentConfig, Config, EvaluationConfig
 from rpf_torchrl.envs import ACTION_NAMES, IntersectionConfig, IntersectionEnv
 from rpf_torchrl.modules import EnsembleQNetwork, make_gated_actor
 
@@ -208,11 +208,9 @@ def load_agent(path: str | os.PathLike) -> tuple[EnsembleQNetwork, Config]:
         path = path / "agent.pt"
     blob = torch.load(path, map_location="cpu", weights_only=False)
     c = blob["config"]
-    agent = dict(c["agent"])
-    agent["network"] = NetworkConfig(**agent["network"])
     cfg = Config(
         env=IntersectionConfig(**c["env"]),
-        agent=AgentConfig(**agent),
+        agent=AgentConfig(**c["agent"]),  # its network dict becomes a NetworkConfig in __post_init__
         evaluation=EvaluationConfig(**c["evaluation"]),
         seed=c["seed"],
         experiment_name=c["experiment_name"],
