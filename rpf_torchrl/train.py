@@ -289,6 +289,11 @@ class Trainer:
         backend = self.cfg.logger.backend
         if backend == "none":
             return None
+        if backend == "tensorboard":
+            import importlib.util
+
+            if importlib.util.find_spec("tensorboard") is None:
+                raise ImportError("logger=tensorboard needs the tensorboard package: pip install -e '.[tensorboard]'")
         return get_logger(backend, logger_name=str(self.run_dir), experiment_name="logs", state_dict=state)
 
     def _log(self, row: dict[str, Any]) -> None:

@@ -91,3 +91,13 @@ def test_resume_refuses_a_checkpoint_of_another_agent(tmp_path):
     train(compose(TINY + ["training.stop_after_steps=200"]), run_dir=tmp_path)
     with pytest.raises(ValueError, match="different agent"):
         train(compose(TINY + ["agent.prior_scale=3.0"]), run_dir=tmp_path)
+
+
+def test_tensorboard_logger_without_the_package_fails_before_training(tmp_path, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboard" else real(name, *a))
+    with pytest.raises(ImportError, match="tensorboard"):
+        train(compose(TINY + ["logger=tensorboard"]), run_dir=tmp_path)
+    assert not (tmp_path / "metrics.csv").exists()
