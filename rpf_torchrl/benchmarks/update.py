@@ -3,7 +3,9 @@
 Figures (each an update = sample a member-aligned batch from a replay buffer, loss, backward, Adam step,
 target-updater step):
 
-* ``batched K``   one K-member update, all members in one batched computation ([K, M] batch);
+* ``batched K``   one K-member update, all members in one batched computation ([K, M] batch), with the
+                  loss's analytic gradients (``EnsembleDQNLoss.loss_and_grad``, the training default);
+* ``autograd K``  the same update with autograd (``analytic_grad=False``; peer of ``batched K``);
 * ``loop K×1``    the same work as a Python loop over K separate K=1 networks, each with its own
                   loss and optimiser (peer of ``batched K``; target: batched ≥ 4× faster);
 * ``single K=1``  one K=1 update (peer of ``batched K``; target: ``batched K`` ≤ 2× it);
@@ -83,11 +85,18 @@ class _Agent:
     """A network + loss + target updater + Adam + the buffer it samples from."""
 
     def __init__(
-        self, num_members: int, rb: BootstrapReplayBuffer, *, lr: float, interval: int, prior_scale: float = 1.0
+        self,
+        num_members: int,
+        rb: BootstrapReplayBuffer,
+        *,
+        lr: float,
+        interval: int,
+        prior_scale: float = 1.0,
+        analytic_grad: bool = True,
     ) -> None:
         self.net = EnsembleQNetwork(num_members=num_members, prior_scale=prior_scale)
         self.loss, self.updater, self.optim = make_loss_and_updater(
-            self.net, lr=lr, target_update_interval=interval
+            self.net, lr=lr, target_update_interval=interval, analytic_grad=analytic_grad
         )
         self.rb = rb
 
@@ -128,6 +137,7 @@ def run(
 
     interval = 20_000
     batched = _Agent(K, big, lr=5e-4, interval=interval)
+    autograd = _Agent(K, big, lr=5e-4, interval=interval, analytic_grad=False)
     # sample only what the loss reads (everything stays stored)
     big.sample_keys = small.sample_keys = list(batched.loss.in_keys)
     loop = [_Agent(1, small, lr=5e-4, interval=interval) for _ in range(K)]
@@ -144,6 +154,7 @@ def run(
 
     figures: dict[str, Callable[[], object]] = {
         f"batched K={K}": batched.update,
+        f"autograd K={K}": autograd.update,
         f"loop {K}×(K=1)": loop_update,
         "single K=1": single.update,
         f"sample [{K},{M}] from {len(big):,}": big.sample,
@@ -159,18 +170,18 @@ def run(
     stats = {name: {"median_s": statistics.median(v), "min_s": min(v)} for name, v in times.items()}
 
     names = list(figures)
-    b, lp, s1, smp, _ = (stats[n]["median_s"] for n in names)
-    dqn_s = stats[names[4]]["median_s"]
+    b, ag, lp, s1, smp, dqn_s = (stats[n]["median_s"] for n in names)
 
     def verdict(target: str, ok: bool) -> str:
         return f"target {target}: " + ("ok" if ok else "MISSED")
 
     rows = [
         (names[0], stats[names[0]], "", ""),
-        (names[1], stats[names[1]], f"batched is {lp / b:.1f}× faster", verdict("≥ 4×", lp / b >= 4)),
-        (names[2], stats[names[2]], f"batched costs {b / s1:.2f}× it", verdict("≤ 2×", b / s1 <= 2)),
-        (names[3], stats[names[3]], f"{100 * smp / b:.1f}% of a batched update", verdict("< 10%", smp / b < 0.10)),
-        (names[4], stats[names[4]], f"batched costs {b / dqn_s:.2f}× it", "(information)"),
+        (names[1], stats[names[1]], f"analytic is {ag / b:.2f}× faster", "(information)"),
+        (names[2], stats[names[2]], f"batched is {lp / b:.1f}× faster", verdict("≥ 4×", lp / b >= 4)),
+        (names[3], stats[names[3]], f"batched costs {b / s1:.2f}× it", verdict("≤ 2×", b / s1 <= 2)),
+        (names[4], stats[names[4]], f"{100 * smp / b:.1f}% of a batched update", verdict("< 10%", smp / b < 0.10)),
+        (names[5], stats[names[5]], f"batched costs {b / dqn_s:.2f}× it", "(information)"),
     ]
     print(
         f"update benchmark: K={K}, M={M}, torch {torch.__version__}, threads={torch.get_num_threads()}, "

@@ -56,6 +56,10 @@ class EnsembleDQNLoss(LossModule):
         use_action_mask (bool): restrict the argmax at ``s'`` to ``("next", action_mask)``
             (default True; the key must then be present). If a row has no available action the
             argmax runs over all actions (only expected at terminal ``s'``, which is not bootstrapped).
+        analytic_grad (bool): let :meth:`loss_and_grad` use the analytic gradients of
+            :mod:`rpf_torchrl.objectives._analytic` (one TorchScript call, the same numbers as autograd,
+            ~2× faster) when the value network is the standard ``EnsembleQNetwork``. ``False``: always
+            autograd. ``forward`` always builds an autograd graph.
 
     Keys read (defaults; remap with :meth:`set_keys`), input batch ``[K, M]``:
         * the value network's in-keys (``observation`` ``[K, M, 27]``) and the same under ``"next"``;
@@ -134,6 +138,7 @@ class EnsembleDQNLoss(LossModule):
         double_dqn: bool = True,
         delay_value: bool = True,
         use_action_mask: bool = True,
+        analytic_grad: bool = True,
     ) -> None:
         if not isinstance(value_network, TensorDictModule):
             from rpf_torchrl.modules.ensemble import EnsembleQNetwork, make_ensemble_value_module
@@ -155,6 +160,9 @@ class EnsembleDQNLoss(LossModule):
         self.double_dqn = bool(double_dqn)
         self.delay_value = bool(delay_value)
         self.use_action_mask = bool(use_action_mask)
+        if not isinstance(analytic_grad, bool):
+            raise ValueError(f"analytic_grad must be a bool, got {analytic_grad!r}")
+        self.analytic_grad = analytic_grad
         self.delta = delta
         self.gamma = gamma
         self._in_keys = None
@@ -274,6 +282,113 @@ class EnsembleDQNLoss(LossModule):
             q_mean=q_mean,
             target_mean=target_KM.mean(),
         )
+
+    def loss_and_grad(self, tensordict: TensorDictBase) -> TensorDict:
+        """The loss of :meth:`forward` (every entry detached), with ``d loss / dθ`` accumulated into the
+        ``.grad`` of every trainable weight — what ``loss(td)["loss"].backward()`` does.
+
+        With ``analytic_grad=True`` and the standard :class:`~rpf_torchrl.modules.EnsembleQNetwork`
+        value network (no hooks), the loss and the gradients come from one TorchScript call that writes
+        out the chain rule for this network (:func:`rpf_torchrl.objectives._analytic.loss_and_grads`);
+        otherwise from autograd. Both give the same numbers (to float rounding; the tests compare them).
+
+        >>> from rpf_torchrl.modules import EnsembleQNetwork
+        >>> K, M = 2, 3
+        >>> loss_fn = EnsembleDQNLoss(EnsembleQNetwork(num_members=K))
+        >>> data = TensorDict({
+        ...     "observation": torch.rand(K, M, 27), "action": torch.randint(6, (K, M)),
+        ...     ("next", "observation"): torch.rand(K, M, 27),
+        ...     ("next", "action_mask"): torch.ones(K, M, 6, dtype=torch.bool),
+        ...     ("next", "reward"): torch.ones(K, M, 1),
+        ...     ("next", "done"): torch.zeros(K, M, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(K, M, 1, dtype=torch.bool),
+        ... }, batch_size=[K, M])
+        >>> out = loss_fn.loss_and_grad(data)
+        >>> out["loss"].requires_grad, all(p.grad is not None for p in loss_fn.parameters())
+        (False, True)
+        """
+        if tensordict.ndim != 2:
+            raise ValueError(
+                f"EnsembleDQNLoss expects a member-aligned batch [K, M], got batch_size {tuple(tensordict.batch_size)}"
+            )
+        gamma = self._analytic_gamma(tensordict) if self.analytic_grad else None
+        fast = self._fast_weights() if gamma is not None else None
+        if fast is None:
+            out = self(tensordict)
+            out["loss"].backward()
+            out["loss"] = out["loss"].detach()
+            return out
+        net, online, target, prior = fast
+        keys = self.tensor_keys
+        next_td = tensordict.get("next")
+        obs_key = self.value_network_in_keys[0]
+        obs_KMO, next_obs_KMO = tensordict.get(obs_key), next_td.get(obs_key)
+        K, O = net.num_members, net.obs_dim
+        for x in (obs_KMO, next_obs_KMO):
+            if x.shape[0] != K or x.shape[-1:] != (O,) or x.ndim != 3:
+                raise ValueError(
+                    f"member_aligned=True expects observation [K={K}, M, {O}] (row k for member k), "
+                    f"got shape {tuple(x.shape)}"
+                )
+        action = tensordict.get(keys.action)
+        if action.ndim == 3:
+            action = action.squeeze(-1)
+        reward = next_td.get(keys.reward)
+        terminated = next_td.get(keys.terminated, default=next_td.get(keys.done))
+        from rpf_torchrl.modules.ensemble import _dueling_matrix
+        from rpf_torchrl.objectives._analytic import scripted_loss_and_grads
+
+        dueling_C = _dueling_matrix(net.n_actions, obs_KMO.dtype, obs_KMO.device) if net.dueling else None
+        with torch.no_grad():
+            loss, loss_per_member, td_error, q_mean, target_mean, grads = scripted_loss_and_grads()(
+                online,
+                target if self.delay_value else [],
+                prior if prior is not None else [],
+                net.prior_scale,
+                obs_KMO,
+                next_obs_KMO,
+                action,
+                next_td.get(keys.action_mask) if self.use_action_mask else None,
+                reward.reshape(action.shape),
+                terminated.reshape(action.shape),
+                gamma,
+                self.delta,
+                dueling_C,
+                len(net.f.slot_layers),
+                net.ego_dim,
+                net.n_slots,
+                net.slot_dim,
+                self.double_dqn,
+                self.delay_value,
+            )
+            for p, g in zip(online, grads):
+                if not p.requires_grad:
+                    continue
+                if p.grad is None:
+                    p.grad = g
+                else:
+                    p.grad.add_(g)
+        return TensorDict(
+            loss=loss,
+            loss_per_member=loss_per_member,
+            td_error=td_error,
+            q_mean=q_mean,
+            target_mean=target_mean,
+        )
+
+    def _analytic_gamma(self, tensordict: TensorDictBase) -> float | None:
+        """γ of the TD(0) target if the analytic path computes what the value estimator would, else None."""
+        est = self._value_estimator
+        if type(est) is not TD0Estimator or est.average_rewards:
+            return None
+        if tensordict.get(est.tensor_keys.steps_to_next_obs, None) is not None:
+            return None
+        gamma = est.gamma
+        if isinstance(gamma, torch.Tensor):
+            if gamma.numel() != 1:
+                return None
+            gamma = gamma.item()
+        return float(gamma)
 
     def _gather_action(self, tensordict: TensorDictBase, q_KMA: torch.Tensor) -> torch.Tensor:
         action = tensordict.get(self.tensor_keys.action)
@@ -430,6 +545,7 @@ def make_ensemble_dqn_loss(
     double_dqn: bool = True,
     delay_value: bool = True,
     use_action_mask: bool = True,
+    analytic_grad: bool = True,
 ) -> EnsembleDQNLoss:
     """Factory with the paper's defaults (Table II); see :class:`EnsembleDQNLoss`."""
     return EnsembleDQNLoss(
@@ -439,6 +555,7 @@ def make_ensemble_dqn_loss(
         double_dqn=double_dqn,
         delay_value=delay_value,
         use_action_mask=use_action_mask,
+        analytic_grad=analytic_grad,
     )
 
 
@@ -472,6 +589,7 @@ def make_loss_and_updater(
     target_update_interval: int = 20_000,
     lr: float = 5e-4,
     use_action_mask: bool = True,
+    analytic_grad: bool = True,
 ) -> tuple[EnsembleDQNLoss, HardUpdate, torch.optim.Adam]:
     """Loss, target updater and optimiser with the paper's defaults (Table II).
 
@@ -484,7 +602,12 @@ def make_loss_and_updater(
     if isinstance(interval, bool) or not isinstance(interval, int) or interval < 1:
         raise ValueError(f"target_update_interval must be an int >= 1, got {target_update_interval!r}")
     loss = make_ensemble_dqn_loss(
-        net, gamma=gamma, delta=delta, double_dqn=double_dqn, use_action_mask=use_action_mask
+        net,
+        gamma=gamma,
+        delta=delta,
+        double_dqn=double_dqn,
+        use_action_mask=use_action_mask,
+        analytic_grad=analytic_grad,
     )
     updater = HardUpdate(loss, value_network_update_interval=target_update_interval - 1)
     return loss, updater, make_optimizer(loss, lr=lr)
@@ -494,9 +617,13 @@ def update_step(buffer, loss: LossModule, optim: torch.optim.Optimizer, updater:
     """One gradient update of every member (Algorithm 1's inner loop, batched over K): sample a
     member-aligned batch from ``buffer``, compute ``loss``, backward, ``optim.step()``, ``updater.step()``.
     Returns the loss TensorDict."""
-    loss_td = loss(buffer.sample())
+    batch = buffer.sample()
     optim.zero_grad(set_to_none=True)
-    loss_td["loss"].backward()
+    if isinstance(loss, EnsembleDQNLoss):
+        loss_td = loss.loss_and_grad(batch)
+    else:
+        loss_td = loss(batch)
+        loss_td["loss"].backward()
     optim.step()
     updater.step()
     return loss_td
