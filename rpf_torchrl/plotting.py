@@ -88,8 +88,11 @@ def _read_metrics(path: Path) -> dict[str, np.ndarray]:
     return {c: v[keep] for c, v in data.items()}
 
 
-def load_sweep(folder: str | os.PathLike) -> Sweep:
+def load_sweep(folder: str | os.PathLike, *, min_step: int | None = None) -> Sweep:
     """Read every run below ``folder``: ``{agent: {seed: {"metrics", "evaluation", "path"}}}``.
+
+    With ``min_step``, runs whose last evaluation is before that step (unfinished) are left out, with a
+    warning naming them.
 
     ``metrics`` is ``{column: np.ndarray}`` (float, sorted by step); ``evaluation`` is the parsed
     ``evaluation.json`` or ``None``; ``path`` is the run folder. A folder holding ``metrics.csv`` whose
@@ -112,6 +115,9 @@ def load_sweep(folder: str | os.PathLike) -> Sweep:
         metrics = _read_metrics(mpath)
         if not metrics or metrics["step"].size == 0:
             warnings.warn(f"skipping {mpath}: no evaluation rows", stacklevel=2)
+            continue
+        if min_step is not None and metrics["step"][-1] < min_step:
+            warnings.warn(f"skipping {run_dir}: at step {int(metrics['step'][-1])} < {min_step}", stacklevel=2)
             continue
         epath = run_dir / "evaluation.json"
         evaluation = None
@@ -417,13 +423,16 @@ def _missing_inputs(sweep: Sweep, name: str) -> str | None:
     raise KeyError(name)
 
 
-def plot_all(folder: str | os.PathLike, out_dir: str | os.PathLike | None = None) -> list[Path]:
+def plot_all(
+    folder: str | os.PathLike, out_dir: str | os.PathLike | None = None, *, min_step: int | None = None
+) -> list[Path]:
     """Make every figure whose inputs exist below ``folder``, into ``out_dir`` (default
     ``folder/figures``); print which figures were skipped and why. Returns the written paths.
+    ``min_step`` leaves out unfinished runs (see :func:`load_sweep`).
 
     Raises like :func:`load_sweep` when ``folder`` holds no runs.
     """
-    sweep = load_sweep(folder)
+    sweep = load_sweep(folder, min_step=min_step)
     out_dir = Path(folder) / "figures" if out_dir is None else Path(out_dir)
     runs = ", ".join(f"{_label(a)}: seeds {sorted(r)}" for a, r in sweep.items())
     print(f"sweep {folder}: {runs}")

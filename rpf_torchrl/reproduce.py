@@ -43,28 +43,45 @@ VARIANTS = {
 }
 
 
-def find_runs(folder: str | Path) -> dict[str, dict[int, Path]]:
-    """``{agent: {seed: run_folder}}`` for every ``<agent>_seed<seed>`` folder holding an ``agent.pt``."""
+def agent_step(run: str | Path) -> int:
+    """The training step of a run's ``agent.pt`` (the latest networks it wrote)."""
+    return int(torch.load(Path(run) / "agent.pt", weights_only=False, map_location="cpu")["step"])
+
+
+def find_runs(folder: str | Path, *, min_step: int | None = None) -> dict[str, dict[int, Path]]:
+    """``{agent: {seed: run_folder}}`` for every ``<agent>_seed<seed>`` folder holding an ``agent.pt``.
+
+    With ``min_step``, runs whose ``agent.pt`` is from an earlier step (unfinished) are left out and
+    named on stdout.
+    """
     runs: dict[str, dict[int, Path]] = {}
     for agent_pt in sorted(Path(folder).rglob("agent.pt")):
         name = agent_pt.parent.name
         if "_seed" not in name:
             continue
         agent, seed = name.rsplit("_seed", 1)
-        if seed.isdigit():
-            runs.setdefault(agent, {})[int(seed)] = agent_pt.parent
+        if not seed.isdigit():
+            continue
+        if min_step is not None and (step := agent_step(agent_pt.parent)) < min_step:
+            print(f"skipping {agent_pt.parent}: at step {step} < {min_step}", flush=True)
+            continue
+        runs.setdefault(agent, {})[int(seed)] = agent_pt.parent
     if not runs:
-        raise ValueError(f"no runs (<agent>_seed<seed>/agent.pt) under {folder}")
+        at = "" if min_step is None else f" at step >= {min_step}"
+        raise ValueError(f"no runs (<agent>_seed<seed>/agent.pt){at} under {folder}")
     return runs
 
 
-def evaluate_runs(folder: str | Path, *, episodes: int | None = None, force: bool = False) -> list[Path]:
-    """Evaluate every run's final agent (skipping those already evaluated at the same step)."""
+def evaluate_runs(
+    folder: str | Path, *, episodes: int | None = None, force: bool = False, min_step: int | None = None
+) -> list[Path]:
+    """Evaluate every run's final agent (skipping those already evaluated at the same step, and with
+    ``min_step`` those not yet at that step)."""
     written = []
-    for agent, seeds in find_runs(folder).items():
+    for agent, seeds in find_runs(folder, min_step=min_step).items():
         for seed, run in sorted(seeds.items()):
             net, cfg = load_agent(run)
-            step = torch.load(run / "agent.pt", weights_only=False)["step"]
+            step = agent_step(run)
             out = run / "evaluation.json"
             if out.exists() and not force and json.loads(out.read_text()).get("step") == step:
                 continue
@@ -83,13 +100,14 @@ def _mean_std(values: list[float]) -> dict[str, float]:
     return {"mean": float(arr.mean()), "std": float(arr.std())}
 
 
-def summarize(folder: str | Path, out_dir: str | Path) -> dict[str, Any]:
-    """Write ``summary.json``, ``per_seed.csv``, the figures and the two shipped agents to ``out_dir``."""
+def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None = None) -> dict[str, Any]:
+    """Write ``summary.json``, ``per_seed.csv``, the figures and the two shipped agents to ``out_dir``
+    (with ``min_step``: from the runs at that step or later only)."""
     from rpf_torchrl.plotting import plot_all
 
     folder, out_dir = Path(folder), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    runs = find_runs(folder)
+    runs = find_runs(folder, min_step=min_step)
     evals: dict[str, dict[int, dict]] = {}
     steps = []
     for agent, seeds in runs.items():
@@ -100,7 +118,11 @@ def summarize(folder: str | Path, out_dir: str | Path) -> dict[str, Any]:
             evals.setdefault(agent, {})[seed] = json.loads(path.read_text())
             steps.append(evals[agent][seed]["step"])
     summary: dict[str, Any] = {
-        "scale": {"steps": int(min(steps)), "seeds": int(min(len(s) for s in evals.values()))},
+        "scale": {
+            "steps": int(min(steps)),
+            "seeds": int(min(len(s) for s in evals.values())),
+            "seeds_per_agent": {agent: sorted(seeds) for agent, seeds in evals.items()},
+        },
         "in_distribution": {},
         "cv_chosen": {},
         "ood": {},
@@ -153,8 +175,8 @@ def summarize(folder: str | Path, out_dir: str | Path) -> dict[str, Any]:
     agents_dir.mkdir(exist_ok=True)
     for agent, seeds in runs.items():  # the networks of seed 0 (or the lowest seed), small
         shutil.copy(seeds[min(seeds)] / "agent.pt", agents_dir / f"{agent}.pt")
-    plot_all(folder, out_dir / "figures")
+    plot_all(folder, out_dir / "figures", min_step=min_step)
     return summary
 
 
-__all__ = ["VARIANTS", "evaluate_runs", "find_runs", "summarize"]
+__all__ = ["VARIANTS", "agent_step", "evaluate_runs", "find_runs", "summarize"]

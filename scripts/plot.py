@@ -16,9 +16,11 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep", help="folder holding <agent>_seed<seed>/metrics.csv (searched recursively)")
     p.add_argument("--out", default=None, help="output folder (default: SWEEP/figures)")
+    p.add_argument("--min-step", type=int, default=None, help="leave out runs not yet at this step")
     args = p.parse_args(argv)
     try:
-        paths = plot_all(args.sweep, Path(args.sweep) / "figures" if args.out is None else args.out)
+        paths = plot_all(args.sweep, Path(args.sweep) / "figures" if args.out is None else args.out,
+                         min_step=args.min_step)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}")
     for path in paths:

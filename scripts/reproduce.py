@@ -1,8 +1,8 @@
 """Reproduce the paper's experiments: train the sweep, evaluate every final agent, summarise.
 
     python scripts/reproduce.py train --sweep-dir outputs/paper_runs [--steps 1000000] [--jobs 2] [overrides...]
-    python scripts/reproduce.py evaluate --sweep-dir outputs/paper_runs
-    python scripts/reproduce.py summarize --sweep-dir outputs/paper_runs --out outputs/paper
+    python scripts/reproduce.py evaluate --sweep-dir outputs/paper_runs [--min-step N]
+    python scripts/reproduce.py summarize --sweep-dir outputs/paper_runs --out outputs/paper [--min-step N]
 
 `train` runs `scripts/train.py -m experiment=paper seed=0,1,2,3,4 agent=rpf,dqn` with the joblib
 launcher; running it again resumes every unfinished run from its checkpoint.
@@ -28,6 +28,8 @@ def main(argv=None):
     p.add_argument("--agents", default="rpf,dqn", help="train: comma-separated agents")
     p.add_argument("--jobs", type=int, default=2, help="train: parallel jobs (joblib launcher)")
     p.add_argument("--episodes", type=int, default=None, help="evaluate: test episodes (default: 100)")
+    p.add_argument("--min-step", type=int, default=None,
+                   help="evaluate/summarize: only runs at this step or later (leave unfinished runs out)")
     p.add_argument("overrides", nargs="*", help="train: extra Hydra overrides, e.g. training.num_envs=4")
     a = p.parse_intermixed_args(argv)
     if a.stage == "train":
@@ -40,9 +42,9 @@ def main(argv=None):
         print(" ".join(cmd), flush=True)
         raise SystemExit(subprocess.call(cmd, cwd=ROOT))
     if a.stage == "evaluate":
-        evaluate_runs(a.sweep_dir, episodes=a.episodes)
+        evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step)
     else:
-        summary = summarize(a.sweep_dir, a.out)
+        summary = summarize(a.sweep_dir, a.out, min_step=a.min_step)
         print(f"wrote {a.out}/summary.json (scale: {summary['scale']})")
 
 

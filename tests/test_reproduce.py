@@ -1,10 +1,13 @@
 """The reproduction stages on tiny runs: evaluate every run, then summary.json in the documented shape."""
 
 import json
+import shutil
+import warnings
 
 import pytest
 
 from rpf_torchrl.config import compose
+from rpf_torchrl.plotting import load_sweep
 from rpf_torchrl.reproduce import evaluate_runs, find_runs, summarize
 from rpf_torchrl.train import train
 
@@ -26,7 +29,7 @@ def test_summary_has_the_documented_shape(sweep, tmp_path):
     assert len(evaluate_runs(sweep)) == 4
     assert evaluate_runs(sweep) == []  # already evaluated at the same step: nothing to redo
     s = summarize(sweep, tmp_path)
-    assert s["scale"] == {"steps": 300, "seeds": 2}
+    assert s["scale"] == {"steps": 300, "seeds": 2, "seeds_per_agent": {"rpf": [0, 1], "dqn": [0, 1]}}
     for variant in ("rpf", "rpf_gated", "dqn"):
         for k in ("success_rate", "collision_rate", "return"):
             assert set(s["in_distribution"][variant][k]) == {"mean", "std"}
@@ -44,3 +47,23 @@ def test_summarize_needs_the_evaluations(tmp_path):
     train(compose(TINY + ["seed=3"]), run_dir=tmp_path / "runs" / "rpf_seed3")
     with pytest.raises(FileNotFoundError, match="evaluate"):
         summarize(tmp_path / "runs", tmp_path / "out")
+
+
+def test_min_step_leaves_unfinished_runs_out(sweep, tmp_path, capsys):
+    root = tmp_path / "runs"
+    shutil.copytree(sweep / "rpf_seed1", root / "rpf_seed1")
+    short = TINY[:1] + ["training.total_steps=150", "evaluation.interval=150"] + TINY[3:]
+    train(compose(short + ["seed=2"]), run_dir=root / "rpf_seed2")  # an "unfinished" run at step 150
+    assert {a: sorted(s) for a, s in find_runs(root).items()} == {"rpf": [1, 2]}
+    assert {a: sorted(s) for a, s in find_runs(root, min_step=300).items()} == {"rpf": [1]}
+    assert "rpf_seed2: at step 150 < 300" in capsys.readouterr().out
+    with pytest.warns(UserWarning, match="rpf_seed2: at step 150 < 300"):
+        assert list(load_sweep(root, min_step=300)["rpf"]) == [1]
+    evaluate_runs(root, min_step=300)
+    assert not (root / "rpf_seed2" / "evaluation.json").exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = summarize(root, tmp_path / "out", min_step=300)
+    assert s["scale"] == {"steps": 300, "seeds": 1, "seeds_per_agent": {"rpf": [1]}}
+    with pytest.raises(ValueError, match="at step >= 10000"):
+        find_runs(root, min_step=10_000)
