@@ -15,8 +15,11 @@ from rpf_torchrl.config import compose, to_config
 from rpf_torchrl.train import Trainer
 
 
-def measure(agent: str, *, steps: int, warmup: int, num_envs: int, steps_per_collect: int) -> float:
-    """Steps per second of the training loop, with updates, after ``warmup`` steps without them."""
+def measure(
+    agent: str, *, steps: int, warmup: int, num_envs: int, steps_per_collect: int, overrides: list[str] = ()
+) -> float:
+    """Steps per second of the training loop, with updates, after ``warmup`` steps without them
+    (``overrides``: further Hydra overrides, e.g. ``training.updates_per_step=0.25``)."""
     batch = num_envs * steps_per_collect
     cfg = to_config(compose([
         f"agent={agent}",
@@ -30,6 +33,7 @@ def measure(agent: str, *, steps: int, warmup: int, num_envs: int, steps_per_col
         "logger.progress_bar=false",
         f"evaluation.interval={10**9}",
         "evaluation.num_episodes=1",
+        *overrides,
     ]))
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, tmp)
@@ -44,11 +48,12 @@ def main(argv=None) -> dict[str, float]:
     p.add_argument("--warmup", type=int, default=1000, help="steps before updates start (not timed)")
     p.add_argument("--num-envs", type=int, default=1)
     p.add_argument("--steps-per-collect", type=int, default=50)
+    p.add_argument("overrides", nargs="*", help="Hydra overrides for both agents, e.g. agent.batch_size=128")
     a = p.parse_args(argv)
     out = {}
     for agent in ("rpf", "dqn"):
         out[agent] = measure(agent, steps=a.steps, warmup=a.warmup, num_envs=a.num_envs,
-                             steps_per_collect=a.steps_per_collect)
+                             steps_per_collect=a.steps_per_collect, overrides=a.overrides)
     for agent, sps in out.items():
         print(f"{agent:4s} training loop: {sps:8.0f} env steps/s with updates"
               f"  -> 3M steps in {3e6 / sps / 3600:5.2f} h (target for rpf: >= 1000 steps/s, < 1 h)")
