@@ -1,7 +1,8 @@
 """Evaluate a trained agent: in distribution with and without the confidence criterion, and the
 out-of-distribution sweep; writes evaluation.json / evaluation.csv next to the checkpoint.
 
-    python scripts/evaluate.py                                  # the shipped RPF agent (outputs/paper/agents/rpf.pt)
+    python scripts/evaluate.py                                  # the shipped RPF agent (outputs/paper/agents/rpf.pt),
+                                                                # OOD at 10, 15, 20 m/s, into outputs/shipped_rpf/
     python scripts/evaluate.py outputs/quick/rpf_seed0          # a run folder (its agent.pt)
     python scripts/evaluate.py path/to/agent.pt --cv-safe 0.15 --speeds 10 15 20 --episodes 100
     python scripts/evaluate.py --gif episode.gif --episode 3    # also render one test episode
@@ -14,25 +15,32 @@ from pathlib import Path
 
 from rpf_torchrl.evaluation import evaluate_agent, load_agent, render_episode, write_results
 
-SHIPPED = Path(__file__).resolve().parent.parent / "outputs" / "paper" / "agents" / "rpf.pt"
+ROOT = Path(__file__).resolve().parent.parent
+SHIPPED = ROOT / "outputs" / "paper" / "agents" / "rpf.pt"
+SHIPPED_OUT = ROOT / "outputs" / "shipped_rpf"  # not next to the shipped agent: outputs/paper is committed
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("checkpoint", nargs="?", default=str(SHIPPED), help="agent.pt or a run folder")
+    p.add_argument("checkpoint", nargs="?", default=None,
+                   help="agent.pt or a run folder (default: the shipped RPF agent, OOD speeds 10 15 20 unless --speeds)")
     p.add_argument("--cv-safe", type=float, default=None, help="c_v^safe of the gated policy (default: agent's)")
     p.add_argument("--episodes", type=int, default=None, help="test episodes (default: the run's config)")
     p.add_argument("--speeds", type=float, nargs="*", default=None, help="OOD set speeds in m/s")
-    p.add_argument("--out", default=None, help="output folder (default: next to the checkpoint)")
+    p.add_argument("--out", default=None,
+                   help="output folder (default: next to the checkpoint; outputs/shipped_rpf for the shipped agent)")
     p.add_argument("--gif", default=None, help="also write one test episode as a GIF here")
     p.add_argument("--episode", type=int, default=0, help="which test episode the GIF shows")
     p.add_argument("--gif-speed", type=float, default=None, help="OOD speed for the GIF episode")
     args = p.parse_args(argv)
 
-    path = Path(args.checkpoint)
+    shipped = args.checkpoint is None
+    path = SHIPPED if shipped else Path(args.checkpoint)
+    if shipped and args.speeds is None:
+        args.speeds = [10.0, 15.0, 20.0]  # a quick look; the paper's sweep is --speeds 10 11 ... 20
     if not path.exists():
         hint = (" (no agent is shipped yet: train one with `make train` and pass outputs/quick/rpf_seed0)"
-                if path == SHIPPED else "")
+                if shipped else "")
         raise SystemExit(f"no checkpoint at {path}{hint}")
     net, cfg = load_agent(path)
     if args.episodes is not None:
@@ -42,7 +50,12 @@ def main(argv=None):
     if args.cv_safe is not None and not args.cv_safe > 0:
         raise SystemExit(f"--cv-safe={args.cv_safe} must be > 0")
     result = evaluate_agent(net, cfg, cv_safe=args.cv_safe, ood_speeds=args.speeds)
-    out = Path(args.out) if args.out else (path.parent if path.is_file() else path)
+    if args.out:
+        out = Path(args.out)
+    elif shipped:
+        out = SHIPPED_OUT
+    else:
+        out = path.parent if path.is_file() else path
     jpath, cpath = write_results(result, out)
     ind = result["in_distribution"]
     print(f"agent {cfg.agent.name} ({cfg.agent.num_members} members), {result['num_episodes']} test episodes")

@@ -55,6 +55,16 @@ def test_evaluate_script_on_a_tiny_run(trained_run, tmp_path):
     assert "suggested c_v^safe" in proc.stdout
 
 
+def test_evaluate_script_defaults_to_the_shipped_agent(tmp_path):
+    # no checkpoint argument: the committed RPF agent, OOD at 10, 15, 20 m/s (a quick look)
+    assert (ROOT / "outputs" / "paper" / "agents" / "rpf.pt").is_file(), "the shipped RPF agent is committed"
+    proc = _run(["scripts/evaluate.py", "--episodes", "4", "--out", str(tmp_path)])
+    result = json.loads((tmp_path / "evaluation.json").read_text())
+    assert result["agent"] == "rpf"
+    assert set(result["ood"]) == {"10", "15", "20"}
+    assert "agent rpf (10 members)" in proc.stdout
+
+
 def test_multirun_with_joblib_launcher(tmp_path):
     _run(["scripts/train.py", "-m", *TINY, "seed=1,2", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
           f"hydra.sweep.dir={tmp_path}"])
