@@ -260,13 +260,18 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
             eps = ts.run(net, cv_safe=thr, ood_speed=v)
             row[name] = eps.metrics(ecfg.cv_percentiles)
             if name == "greedy":
-                ood_max_cv.append((v, eps.max_cv()))
+                ood_max_cv.append((v, eps.max_cv(), eps.collision))
         result["ood"][f"{v:g}"] = row
     id_max = plain.max_cv()
-    beyond = [m for v, m in ood_max_cv if v > cfg.env.other_speed_max]
+    beyond = [m for v, m, _ in ood_max_cv if v > cfg.env.other_speed_max]
+    # every greedy episode (in distribution and at every OOD speed): collision episodes vs the others
+    all_max = np.concatenate([id_max, *[m for _, m, _ in ood_max_cv]])
+    all_col = np.concatenate([plain.collision, *[c for _, _, c in ood_max_cv]])
     result["auc"] = {
         "collision_vs_normal": roc_auc(id_max[plain.collision], id_max[~plain.collision]),
+        "collision_vs_normal_all_sets": roc_auc(all_max[all_col], all_max[~all_col]),
         "ood_vs_in_distribution": roc_auc(np.concatenate(beyond) if beyond else np.array([]), id_max),
+        "ood_vs_in_distribution_by_speed": {f"{v:g}": roc_auc(m, id_max) for v, m, _ in ood_max_cv},
     }
     return result
 

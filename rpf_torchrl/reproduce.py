@@ -100,6 +100,16 @@ def _mean_std(values: list[float]) -> dict[str, float]:
     return {"mean": float(arr.mean()), "std": float(arr.std())}
 
 
+def _finite_or_null(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_null(v) for v in obj]
+    return obj
+
+
 def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None = None) -> dict[str, Any]:
     """Write ``summary.json``, ``per_seed.csv``, the figures and the two shipped agents to ``out_dir``
     (with ``min_step``: from the runs at that step or later only)."""
@@ -156,14 +166,27 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
             "mean": float(np.mean([e["in_distribution"]["greedy"]["cv_mean"] for e in rpf])),
             "p99": float(np.mean([e["in_distribution"]["greedy"]["cv_p99"] for e in rpf])),
         }
+        def auc(path: tuple[str, ...]) -> dict[str, Any]:
+            # mean/std over the seeds where it is defined (a seed without, e.g., any collision has none)
+            values = []
+            for e in rpf:
+                v = e["auc"]
+                for key in path:
+                    v = v.get(key) if isinstance(v, dict) else None
+                if v is not None and not math.isnan(v):
+                    values.append(v)
+            return {**_mean_std(values), "seeds": len(values)} if values else {"mean": None, "std": None, "seeds": 0}
+
+        speeds = list(rpf[0]["ood"])
         summary["beyond_paper"] = {
             "suggested_cv_safe": _mean_std([e["suggested_cv_safe"] for e in rpf]),
-            "auc_collision_vs_normal": _mean_std(
-                [e["auc"]["collision_vs_normal"] for e in rpf if not math.isnan(e["auc"]["collision_vs_normal"])]
-                or [float("nan")]),
-            "auc_ood_vs_in_distribution": _mean_std([e["auc"]["ood_vs_in_distribution"] for e in rpf]),
+            "auc_collision_vs_normal": auc(("collision_vs_normal",)),
+            "auc_collision_vs_normal_all_sets": auc(("collision_vs_normal_all_sets",)),
+            "auc_ood_vs_in_distribution": auc(("ood_vs_in_distribution",)),
+            "auc_ood_vs_in_distribution_by_speed": {v: auc(("ood_vs_in_distribution_by_speed", v)) for v in speeds},
         }
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    # strict JSON (no NaN/Infinity), so that any JSON reader takes it: undefined values are null
+    (out_dir / "summary.json").write_text(json.dumps(_finite_or_null(summary), indent=2, allow_nan=False))
     with open(out_dir / "per_seed.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(per_seed_rows[0]))
         w.writeheader()

@@ -28,6 +28,7 @@ def main(argv=None):
     p.add_argument("--agents", default="rpf,dqn", help="train: comma-separated agents")
     p.add_argument("--jobs", type=int, default=2, help="train: parallel jobs (joblib launcher)")
     p.add_argument("--episodes", type=int, default=None, help="evaluate: test episodes (default: 100)")
+    p.add_argument("--force", action="store_true", help="evaluate: redo runs already evaluated at their step")
     p.add_argument("--min-step", type=int, default=None,
                    help="evaluate/summarize: only runs at this step or later (leave unfinished runs out)")
     p.add_argument("overrides", nargs="*", help="train: extra Hydra overrides, e.g. training.num_envs=4")
@@ -42,7 +43,7 @@ def main(argv=None):
         print(" ".join(cmd), flush=True)
         raise SystemExit(subprocess.call(cmd, cwd=ROOT))
     if a.stage == "evaluate":
-        evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step)
+        evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step, force=a.force)
     else:
         summary = summarize(a.sweep_dir, a.out, min_step=a.min_step)
         print(f"wrote {a.out}/summary.json (scale: {summary['scale']})")

@@ -36,7 +36,14 @@ def test_summary_has_the_documented_shape(sweep, tmp_path):
         assert set(s["ood"][variant]) == {"10", "20"}
         assert set(s["ood"][variant]["20"]) >= {"collision_rate", "fallback_rate"}
     assert s["cv_chosen"]["p99"] >= s["cv_chosen"]["mean"] > 0
-    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    def reject(constant):
+        raise ValueError(f"summary.json is not strict JSON: {constant}")
+
+    on_disk = json.loads((tmp_path / "summary.json").read_text(), parse_constant=reject)
+    beyond = on_disk["beyond_paper"]
+    assert set(beyond["auc_ood_vs_in_distribution_by_speed"]) == {"10", "20"}
+    for key in ("auc_collision_vs_normal", "auc_collision_vs_normal_all_sets", "auc_ood_vs_in_distribution"):
+        assert beyond[key]["seeds"] in (0, 1, 2) and (beyond[key]["mean"] is None) == (beyond[key]["seeds"] == 0)
     assert on_disk["scale"] == s["scale"]
     assert (tmp_path / "agents" / "rpf.pt").exists() and (tmp_path / "agents" / "dqn.pt").exists()
     assert (tmp_path / "per_seed.csv").exists()

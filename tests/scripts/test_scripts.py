@@ -50,6 +50,9 @@ def test_evaluate_script_on_a_tiny_run(trained_run, tmp_path):
     assert set(result["in_distribution"]) == {"greedy", "gated", "gated_suggested"}
     assert set(result["ood"]) == {"12", "20"}
     assert result["suggested_cv_safe"] > 0
+    assert set(result["auc"]) == {"collision_vs_normal", "collision_vs_normal_all_sets", "ood_vs_in_distribution",
+                                  "ood_vs_in_distribution_by_speed"}
+    assert set(result["auc"]["ood_vs_in_distribution_by_speed"]) == {"12", "20"}
     assert (trained_run / "evaluation.csv").exists()
     assert gif.exists() and gif.stat().st_size > 1000
     assert "suggested c_v^safe" in proc.stdout
