@@ -22,21 +22,33 @@ import torch
 from torch import Tensor
 
 
+def _trunk_activations(
+    W: List[Tensor], obs_KNO: Tensor, n_slot_layers: int, ego_dim: int, n_slots: int, slot_dim: int,
+    dueling_C: Optional[Tensor],
+) -> Tuple[Tensor, List[Tensor], Tensor, Tensor, Tensor]:
+    """The trunk's output ``[K, N, A]`` and what its backward pass needs: the slot activations (input
+    first, ``[K, N*n_slots, ·]`` each), the ego layer's output, the joint layer's input and output."""
+    K, N = obs_KNO.shape[0], obs_KNO.shape[1]
+    s = obs_KNO[:, :, ego_dim:].reshape(K, N * n_slots, slot_dim)
+    slots: List[Tensor] = [s]
+    for i in range(n_slot_layers):
+        s = torch.relu_(torch.baddbmm(W[2 * i + 1], s, W[2 * i]))
+        slots.append(s)
+    i = 2 * n_slot_layers
+    e = torch.relu_(torch.baddbmm(W[i + 1], obs_KNO[:, :, :ego_dim], W[i]))
+    z = torch.cat([e, s.view(K, N, -1)], -1)
+    j = torch.relu_(torch.baddbmm(W[i + 3], z, W[i + 2]))
+    o = torch.baddbmm(W[i + 5], j, W[i + 4])
+    if dueling_C is not None:
+        o = torch.matmul(o, dueling_C)
+    return o, slots, e, z, j
+
+
 def _trunk(
     W: List[Tensor], obs_KNO: Tensor, n_slot_layers: int, ego_dim: int, n_slots: int, slot_dim: int,
     dueling_C: Optional[Tensor],
 ) -> Tensor:
-    K, N = obs_KNO.shape[0], obs_KNO.shape[1]
-    s = obs_KNO[:, :, ego_dim:].reshape(K, N * n_slots, slot_dim)
-    for i in range(n_slot_layers):
-        s = torch.relu_(torch.baddbmm(W[2 * i + 1], s, W[2 * i]))
-    i = 2 * n_slot_layers
-    e = torch.relu_(torch.baddbmm(W[i + 1], obs_KNO[:, :, :ego_dim], W[i]))
-    j = torch.relu_(torch.baddbmm(W[i + 3], torch.cat([e, s.view(K, N, -1)], -1), W[i + 2]))
-    o = torch.baddbmm(W[i + 5], j, W[i + 4])
-    if dueling_C is not None:
-        o = torch.matmul(o, dueling_C)
-    return o
+    return _trunk_activations(W, obs_KNO, n_slot_layers, ego_dim, n_slots, slot_dim, dueling_C)[0]
 
 
 def loss_and_grads(
@@ -69,22 +81,11 @@ def loss_and_grads(
     has_prior = len(prior) > 0
     # One online pass over [s, s'] when Double DQN needs f(s'); only the s half is differentiated.
     x_KNO = torch.cat([obs_KMO, next_obs_KMO], 1) if double_dqn or not delay_value else obs_KMO
-    N = x_KNO.shape[1]
 
     # ---- online forward, activations kept for the backward pass
-    slots: List[Tensor] = []
-    s = x_KNO[:, :, ego_dim:].reshape(K, N * n_slots, slot_dim)
-    slots.append(s)
-    for i in range(n_slot_layers):
-        s = torch.relu_(torch.baddbmm(online[2 * i + 1], s, online[2 * i]))
-        slots.append(s)
+    f_KNA, slots, e, z, j = _trunk_activations(online, x_KNO, n_slot_layers, ego_dim, n_slots, slot_dim, dueling_C)
     L = 2 * n_slot_layers
     ego = x_KNO[:, :, :ego_dim]
-    e = torch.relu_(torch.baddbmm(online[L + 1], ego, online[L]))
-    z = torch.cat([e, s.view(K, N, -1)], -1)
-    j = torch.relu_(torch.baddbmm(online[L + 3], z, online[L + 2]))
-    o = torch.baddbmm(online[L + 5], j, online[L + 4])
-    f_KNA = torch.matmul(o, dueling_C) if dueling_C is not None else o
 
     # ---- targets (no gradient flows through any of this)
     if has_prior:

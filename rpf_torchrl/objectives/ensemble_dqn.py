@@ -35,6 +35,23 @@ from torchrl.objectives.value import TD0Estimator
 __all__ = ["EnsembleDQNLoss", "make_ensemble_dqn_loss", "make_loss_and_updater", "make_optimizer"]
 
 
+def _check_member_aligned_batch(tensordict: TensorDictBase) -> None:
+    if tensordict.ndim != 2:
+        raise ValueError(
+            f"EnsembleDQNLoss expects a member-aligned batch [K, M], got batch_size {tuple(tensordict.batch_size)}"
+        )
+
+
+def _check_member_aligned_obs(net, *observations: torch.Tensor) -> None:
+    K, O = net.num_members, net.obs_dim
+    for x in observations:
+        if x.ndim != 3 or x.shape[0] != K or x.shape[-1] != O:
+            raise ValueError(
+                f"member_aligned=True expects observation [K={K}, M, {O}] (row k for member k), "
+                f"got shape {tuple(x.shape)}"
+            )
+
+
 class EnsembleDQNLoss(LossModule):
     """Member-aligned ensemble Double-DQN loss (Huber δ), in the style of :class:`torchrl.objectives.DQNLoss`.
 
@@ -58,7 +75,7 @@ class EnsembleDQNLoss(LossModule):
             argmax runs over all actions (only expected at terminal ``s'``, which is not bootstrapped).
         analytic_grad (bool): let :meth:`loss_and_grad` use the analytic gradients of
             :mod:`rpf_torchrl.objectives._analytic` (one TorchScript call, the same numbers as autograd,
-            ~2× faster) when the value network is the standard ``EnsembleQNetwork``. ``False``: always
+            a ~1.3× faster update) when the value network is the standard ``EnsembleQNetwork``. ``False``: always
             autograd. ``forward`` always builds an autograd graph.
 
     Keys read (defaults; remap with :meth:`set_keys`), input batch ``[K, M]``:
@@ -260,10 +277,7 @@ class EnsembleDQNLoss(LossModule):
         ``s'`` in one call (``[K, 2M]``, the ``s'`` half detached), the target network (parameters swapped
         in from ``target_value_network_params``) on ``s'`` under ``torch.no_grad()``.
         """
-        if tensordict.ndim != 2:
-            raise ValueError(
-                f"EnsembleDQNLoss expects a member-aligned batch [K, M], got batch_size {tuple(tensordict.batch_size)}"
-            )
+        _check_member_aligned_batch(tensordict)
         fast = self._fast_weights()
         if fast is not None:
             q_sa_KM, target_KM = self._fast_q_and_target(tensordict, *fast)
@@ -307,10 +321,7 @@ class EnsembleDQNLoss(LossModule):
         >>> out["loss"].requires_grad, all(p.grad is not None for p in loss_fn.parameters())
         (False, True)
         """
-        if tensordict.ndim != 2:
-            raise ValueError(
-                f"EnsembleDQNLoss expects a member-aligned batch [K, M], got batch_size {tuple(tensordict.batch_size)}"
-            )
+        _check_member_aligned_batch(tensordict)
         gamma = self._analytic_gamma(tensordict) if self.analytic_grad else None
         fast = self._fast_weights() if gamma is not None else None
         if fast is None:
@@ -323,13 +334,7 @@ class EnsembleDQNLoss(LossModule):
         next_td = tensordict.get("next")
         obs_key = self.value_network_in_keys[0]
         obs_KMO, next_obs_KMO = tensordict.get(obs_key), next_td.get(obs_key)
-        K, O = net.num_members, net.obs_dim
-        for x in (obs_KMO, next_obs_KMO):
-            if x.shape[0] != K or x.shape[-1:] != (O,) or x.ndim != 3:
-                raise ValueError(
-                    f"member_aligned=True expects observation [K={K}, M, {O}] (row k for member k), "
-                    f"got shape {tuple(x.shape)}"
-                )
+        _check_member_aligned_obs(net, obs_KMO, next_obs_KMO)
         action = tensordict.get(keys.action)
         if action.ndim == 3:
             action = action.squeeze(-1)
@@ -432,13 +437,7 @@ class EnsembleDQNLoss(LossModule):
         obs_key = self.value_network_in_keys[0]
         next_td = tensordict.get("next")
         obs_KMO, next_obs_KMO = tensordict.get(obs_key), next_td.get(obs_key)
-        K, O = net.num_members, net.obs_dim
-        for x in (obs_KMO, next_obs_KMO):
-            if x.shape[0] != K or x.shape[-1:] != (O,):
-                raise ValueError(
-                    f"member_aligned=True expects observation [K={K}, *M, {O}] (row k for member k), "
-                    f"got shape {tuple(x.shape)}"
-                )
+        _check_member_aligned_obs(net, obs_KMO, next_obs_KMO)
         beta, trunk = net.prior_scale, net.f.functional
         with torch.no_grad():
             # Separate [K, M] passes measured faster than one pass over stacked weight sets.
