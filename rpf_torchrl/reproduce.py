@@ -100,6 +100,15 @@ def _mean_std(values: list[float]) -> dict[str, float]:
     return {"mean": float(arr.mean()), "std": float(arr.std())}
 
 
+def _mean_std_defined(values: list[float | None]) -> dict[str, Any]:
+    """Mean/std over the seeds where a value is defined (e.g. a seed without any collision has no
+    collision AUC), and how many those are."""
+    defined = [v for v in values if v is not None and not math.isnan(v)]
+    if not defined:
+        return {"mean": None, "std": None, "seeds": 0}
+    return {**_mean_std(defined), "seeds": len(defined)}
+
+
 def _finite_or_null(obj: Any) -> Any:
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
@@ -166,24 +175,16 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
             "mean": float(np.mean([e["in_distribution"]["greedy"]["cv_mean"] for e in rpf])),
             "p99": float(np.mean([e["in_distribution"]["greedy"]["cv_p99"] for e in rpf])),
         }
-        def auc(path: tuple[str, ...]) -> dict[str, Any]:
-            # mean/std over the seeds where it is defined (a seed without, e.g., any collision has none)
-            values = []
-            for e in rpf:
-                v = e["auc"]
-                for key in path:
-                    v = v.get(key) if isinstance(v, dict) else None
-                if v is not None and not math.isnan(v):
-                    values.append(v)
-            return {**_mean_std(values), "seeds": len(values)} if values else {"mean": None, "std": None, "seeds": 0}
-
+        aucs = [e["auc"] for e in rpf]
         speeds = list(rpf[0]["ood"])
         summary["beyond_paper"] = {
             "suggested_cv_safe": _mean_std([e["suggested_cv_safe"] for e in rpf]),
-            "auc_collision_vs_normal": auc(("collision_vs_normal",)),
-            "auc_collision_vs_normal_all_sets": auc(("collision_vs_normal_all_sets",)),
-            "auc_ood_vs_in_distribution": auc(("ood_vs_in_distribution",)),
-            "auc_ood_vs_in_distribution_by_speed": {v: auc(("ood_vs_in_distribution_by_speed", v)) for v in speeds},
+            **{f"auc_{key}": _mean_std_defined([a.get(key) for a in aucs])
+               for key in ("collision_vs_normal", "collision_vs_normal_all_sets", "ood_vs_in_distribution")},
+            "auc_ood_vs_in_distribution_by_speed": {
+                v: _mean_std_defined([a.get("ood_vs_in_distribution_by_speed", {}).get(v) for a in aucs])
+                for v in speeds
+            },
         }
     # strict JSON (no NaN/Infinity), so that any JSON reader takes it: undefined values are null
     (out_dir / "summary.json").write_text(json.dumps(_finite_or_null(summary), indent=2, allow_nan=False))
