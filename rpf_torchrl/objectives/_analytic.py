@@ -159,8 +159,19 @@ _scripted = None
 
 
 def scripted_loss_and_grads():
-    """:func:`loss_and_grads` compiled with TorchScript (once per process)."""
+    """:func:`loss_and_grads` compiled with TorchScript (once per process; the simulator's dynamics use
+    TorchScript too). Where this torch build cannot script it (TorchScript is deprecated upstream), the
+    same function runs eagerly: the same numbers, without the saving of per-op overhead."""
     global _scripted
     if _scripted is None:
-        _scripted = torch.jit.script(loss_and_grads)
+        import warnings
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                _scripted = torch.jit.script(loss_and_grads)
+        except Exception as e:  # noqa: BLE001 - any scripting failure: run eagerly
+            warnings.warn(f"TorchScript unavailable for the analytic loss gradients ({e}); running them eagerly",
+                          stacklevel=2)
+            _scripted = loss_and_grads
     return _scripted

@@ -68,6 +68,23 @@ def test_analytic_gradients_equal_autograd(K, net_kwargs, loss_kwargs):
         assert any(p.grad.abs().sum() > 0 for p in net.parameters())
 
 
+def test_eager_fallback_gives_the_same_gradients(monkeypatch):
+    # where TorchScript cannot compile the function, it runs eagerly: the same numbers
+    from rpf_torchrl.objectives import _analytic
+
+    K = 3
+    net, net_ref, analytic, reference = _pair(K, {}, {})
+    data = batch(K, 8, seed=5)
+    analytic.loss_and_grad(data)
+    scripted = [p.grad.clone() for p in net.parameters()]
+    for p in net.parameters():
+        p.grad = None
+    monkeypatch.setattr(_analytic, "_scripted", _analytic.loss_and_grads)
+    analytic.loss_and_grad(data)
+    for p, g in zip(net.parameters(), scripted):
+        torch.testing.assert_close(p.grad, g, rtol=1e-6, atol=1e-7)
+
+
 def test_training_with_analytic_gradients_follows_autograd():
     # 30 full updates (Adam, a target copy every 10) from the same start and the same batches
     K = 4
