@@ -249,6 +249,7 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
         "in_distribution": {"greedy": plain.metrics(ecfg.cv_percentiles)},
         "ood": {},
         "cv_before_collision": plain.cv_before_collisions(),
+        "cv_before_collision_ood": {},  # speed -> traces, policy without the criterion
     }
     for name, thr in policies.items():
         if name != "greedy":
@@ -261,6 +262,7 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
             row[name] = eps.metrics(ecfg.cv_percentiles)
             if name == "greedy":
                 ood_max_cv.append((v, eps.max_cv(), eps.collision))
+                result["cv_before_collision_ood"][f"{v:g}"] = eps.cv_before_collisions()
         result["ood"][f"{v:g}"] = row
     id_max = plain.max_cv()
     beyond = [m for v, m, _ in ood_max_cv if v > cfg.env.other_speed_max]

@@ -285,19 +285,8 @@ def plot_cv(sweep: Sweep, out: str | os.PathLike, agent: str = "rpf", cv_safe: f
     return _save(fig, out)
 
 
-def plot_cv_before_collision(sweep: Sweep, out: str | os.PathLike, agent: str = "rpf") -> Path:
-    """Fig. 7: c_v of the chosen action during the last decisions before each in-distribution collision
-    (policy without the criterion), t=0 s at the collision and ``-0.25 s`` per earlier decision; one
-    faint line per collision episode of every seed, and their mean. With no collisions the figure says so."""
-    if agent not in sweep:
-        raise KeyError(f"no {agent} runs in the sweep (agents: {sorted(sweep)})")
-    evals = _with_evaluation(sweep[agent])
-    if not evals:
-        raise KeyError(f"no {agent} run has an evaluation.json")
-    traces = [np.asarray(t, dtype=float) for e in evals.values() for t in e.get("cv_before_collision") or []
-              if len(t)]
-    fig, (ax,) = _new_figure()
-    c = _color(agent, 0)
+def _plot_traces(ax, traces: list[np.ndarray], color: str, cv_safe: float, empty_text: str) -> None:
+    """c_v traces right-aligned at the collision (t = 0), one faint line each, and their mean."""
     if traces:
         horizon = max(t.size for t in traces)
         mat = np.full((len(traces), horizon), np.nan)
@@ -305,26 +294,60 @@ def plot_cv_before_collision(sweep: Sweep, out: str | os.PathLike, agent: str = 
             mat[i, horizon - t.size:] = t  # right-aligned: the last entry is the collision
         times = -DECISION_DT * np.arange(horizon - 1, -1, -1)
         for i, row in enumerate(mat):
-            ax.plot(times, row, color=c, alpha=max(0.08, min(0.5, 3.0 / len(traces))), lw=0.8,
+            ax.plot(times, row, color=color, alpha=max(0.08, min(0.5, 3.0 / len(traces))), lw=0.8,
                     label="single collision episode" if i == 0 else None)
         ax.plot(times, _mean_std(mat)[0], color="k", lw=2, label="mean")
-        cv_safe = _cv_safe_of(sweep[agent])
         ax.axhline(cv_safe, color="k", ls="--", lw=1, label=f"$c_\\mathrm{{v}}^\\mathrm{{safe}}={cv_safe:g}$")
         ax.set_xlim(times[0], 0)
         ax.set_ylim(bottom=0)
         ax.legend(fontsize="small", loc="upper left")
     else:
-        ax.text(0.5, 0.5, "no collisions in the test episodes", transform=ax.transAxes,
-                ha="center", va="center", fontsize="large")
+        ax.text(0.5, 0.5, empty_text, transform=ax.transAxes, ha="center", va="center", fontsize="large")
         ax.set_xlim(-DECISION_DT * 19, 0)
         ax.set_ylim(0, 1)
     ax.set_xlabel("time before the collision, $t$ [s]")
     ax.set_ylabel("$c_\\mathrm{v}$ of the chosen action [-]")
     ax.grid(alpha=0.3)
+
+
+def plot_cv_before_collision(sweep: Sweep, out: str | os.PathLike, agent: str = "rpf") -> Path:
+    """Fig. 7: c_v of the chosen action during the last decisions before each collision (policy without
+    the criterion), t=0 s at the collision and ``-0.25 s`` per earlier decision; one faint line per
+    collision episode of every seed, and their mean. Panel (a): the in-distribution test episodes (the
+    paper's figure); panel (b), where the evaluations have them: the collisions of the out-of-distribution
+    sets (every speed). A panel without collisions says so."""
+    if agent not in sweep:
+        raise KeyError(f"no {agent} runs in the sweep (agents: {sorted(sweep)})")
+    evals = _with_evaluation(sweep[agent])
+    if not evals:
+        raise KeyError(f"no {agent} run has an evaluation.json")
+
+    def as_traces(lists) -> list[np.ndarray]:
+        return [np.asarray(t, dtype=float) for t in lists or [] if len(t)]
+
+    traces = [t for e in evals.values() for t in as_traces(e.get("cv_before_collision"))]
+    with_ood = [e for e in evals.values() if "cv_before_collision_ood" in e]
+    ood_traces = [t for e in with_ood for lists in e["cv_before_collision_ood"].values() for t in as_traces(lists)]
+    speeds = sorted({float(v) for e in with_ood for v in e["cv_before_collision_ood"]})
+    fig, axes = _new_figure(nrows=2 if with_ood else 1, figsize=(7.0, 7.6 if with_ood else 4.2))
+    c, cv_safe = _color(agent, 0), _cv_safe_of(sweep[agent])
     steps = max(r["metrics"]["step"].max() for r in sweep[agent].values())
-    ax.set_title(f"{_label(agent)}: $c_\\mathrm{{v}}$ before in-distribution collisions (paper Fig. 7)\n"
-                 f"{len(traces)} collision episode{'' if len(traces) == 1 else 's'} over "
-                 f"{_seeds_text(len(evals))}, agents after {steps:,.0f} training steps", fontsize="medium")
+
+    def count(n: int) -> str:
+        return f"{n} collision episode{'' if n == 1 else 's'}"
+
+    _plot_traces(axes[0], traces, c, cv_safe, "no collisions in the test episodes")
+    if with_ood:
+        axes[0].set_title(f"(a) within the training distribution: {count(len(traces))}", fontsize="medium")
+        _plot_traces(axes[1], ood_traces, c, cv_safe, "no collisions out of distribution")
+        axes[1].set_title(f"(b) out of distribution (set speeds {speeds[0]:g}–{speeds[-1]:g} m/s): "
+                          f"{count(len(ood_traces))}", fontsize="medium")
+        fig.suptitle(f"{_label(agent)}: $c_\\mathrm{{v}}$ before collisions, without the criterion (paper Fig. 7)\n"
+                     f"{_seeds_text(len(evals))}, agents after {steps:,.0f} training steps", fontsize="medium")
+    else:
+        axes[0].set_title(f"{_label(agent)}: $c_\\mathrm{{v}}$ before in-distribution collisions (paper Fig. 7)\n"
+                          f"{count(len(traces))} over {_seeds_text(len(evals))}, agents after {steps:,.0f} "
+                          "training steps", fontsize="medium")
     return _save(fig, out)
 
 

@@ -56,6 +56,7 @@ def _write_run(d: Path, agent: str, seed: int, rows: int, evaluation=True, colli
                    if ens else {})
                 for k, v in enumerate(speeds)},
         "cv_before_collision": [[0.02 + 0.01 * t for t in range(20)], [0.05, 0.1, 0.3]] if collisions else [],
+        "cv_before_collision_ood": {"20": [[0.1, 0.5, 0.9]] if collisions else [], "10": []},
         "auc": {"collision_vs_normal": 0.9, "ood_vs_in_distribution": 0.8},
     }
     (d / "evaluation.json").write_text(json.dumps(ev, indent=2))  # writes Infinity like evaluate.py
@@ -134,6 +135,24 @@ def test_missing_evaluation_skips_only_those_figures(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "skipped fig7_cv_before_collision.png" in printed and "skipped fig8_ood.png" in printed
     assert "evaluation.json" in printed
+
+
+def test_fig7_of_an_evaluation_without_ood_traces(tmp_path):
+    # evaluation.json written before the OOD traces were recorded: the in-distribution panel only
+    root = tmp_path / "sweep"
+    _write_run(root / "rpf_seed0", "rpf", 0, rows=3)
+    epath = root / "rpf_seed0" / "evaluation.json"
+    ev = json.loads(epath.read_text())
+    del ev["cv_before_collision_ood"]
+    epath.write_text(json.dumps(ev))
+    _assert_png(plotting.plot_cv_before_collision(load_sweep(root), tmp_path / "fig7.png"))
+    assert imread(tmp_path / "fig7.png").shape[0] < imread(_two_panel_fig7(tmp_path)).shape[0]
+
+
+def _two_panel_fig7(tmp_path) -> Path:
+    root = tmp_path / "sweep2"
+    _write_run(root / "rpf_seed0", "rpf", 0, rows=3)
+    return plotting.plot_cv_before_collision(load_sweep(root), tmp_path / "fig7_two.png")
 
 
 def test_no_collisions_and_dqn_only(tmp_path, capsys):
