@@ -299,7 +299,12 @@ def _plot_traces(ax, traces: list[np.ndarray], color: str, cv_safe: float, empty
         ax.plot(times, _mean_std(mat)[0], color="k", lw=2, label="mean")
         ax.axhline(cv_safe, color="k", ls="--", lw=1, label=f"$c_\\mathrm{{v}}^\\mathrm{{safe}}={cv_safe:g}$")
         ax.set_xlim(times[0], 0)
-        ax.set_ylim(bottom=0)
+        positive = mat[np.isfinite(mat) & (mat > 0)]
+        if positive.size and positive.max() > 20 * cv_safe:  # a few traces far above the rest: log axis
+            ax.set_yscale("log")
+            ax.set_ylim(bottom=max(positive.min(), 1e-3))
+        else:
+            ax.set_ylim(bottom=0)
         ax.legend(fontsize="small", loc="upper left")
     else:
         ax.text(0.5, 0.5, empty_text, transform=ax.transAxes, ha="center", va="center", fontsize="large")
