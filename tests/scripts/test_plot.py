@@ -56,7 +56,7 @@ def _write_run(d: Path, agent: str, seed: int, rows: int, evaluation=True, colli
                    if ens else {})
                 for k, v in enumerate(speeds)},
         "cv_before_collision": [[0.02 + 0.01 * t for t in range(20)], [0.05, 0.1, 0.3]] if collisions else [],
-        "cv_before_collision_ood": {"20": [[0.1, 0.5, 0.9]] if collisions else [], "10": []},
+        "cv_before_collision_ood": {"20": [[0.1, 0.5, 9.0]] if collisions else [], "10": []},  # 9 > 20·0.2: log axis
         "auc": {"collision_vs_normal": 0.9, "ood_vs_in_distribution": 0.8},
     }
     (d / "evaluation.json").write_text(json.dumps(ev, indent=2))  # writes Infinity like evaluate.py
