@@ -79,8 +79,9 @@ def loss_and_grads(
     """
     K, M = obs_KMO.shape[0], obs_KMO.shape[1]
     has_prior = len(prior) > 0
-    # One online pass over [s, s'] when Double DQN needs f(s'); only the s half is differentiated.
-    x_KNO = torch.cat([obs_KMO, next_obs_KMO], 1) if double_dqn or not delay_value else obs_KMO
+    both_KNO = torch.cat([obs_KMO, next_obs_KMO], 1)  # [s, s']
+    # One online pass over [s, s'] when the target needs the online f(s'); only the s half is differentiated.
+    x_KNO = both_KNO if double_dqn or not delay_value else obs_KMO
 
     # ---- online forward, activations kept for the backward pass
     f_KNA, slots, e, z, j = _trunk_activations(online, x_KNO, n_slot_layers, ego_dim, n_slots, slot_dim, dueling_C)
@@ -89,7 +90,7 @@ def loss_and_grads(
 
     # ---- targets (no gradient flows through any of this)
     if has_prior:
-        p_KNA = _trunk(prior, torch.cat([obs_KMO, next_obs_KMO], 1), n_slot_layers, ego_dim, n_slots, slot_dim, dueling_C)
+        p_KNA = _trunk(prior, both_KNO, n_slot_layers, ego_dim, n_slots, slot_dim, dueling_C)
         p_s, p_next = p_KNA[:, :M], p_KNA[:, M:]
         q_KMA = f_KNA[:, :M] + prior_scale * p_s
     else:
