@@ -331,7 +331,7 @@ def plot_cv_before_collision(sweep: Sweep, out: str | os.PathLike, agent: str = 
         return [np.asarray(t, dtype=float) for t in lists or [] if len(t)]
 
     traces = [t for e in evals.values() for t in as_traces(e.get("cv_before_collision"))]
-    with_ood = [e for e in evals.values() if "cv_before_collision_ood" in e]
+    with_ood = [e for e in evals.values() if e.get("cv_before_collision_ood")]  # evaluated at OOD speeds
     ood_traces = [t for e in with_ood for lists in e["cv_before_collision_ood"].values() for t in as_traces(lists)]
     speeds = sorted({float(v) for e in with_ood for v in e["cv_before_collision_ood"]})
     fig, axes = _new_figure(nrows=2 if with_ood else 1, figsize=(7.0, 7.6 if with_ood else 4.2))

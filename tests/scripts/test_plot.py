@@ -147,6 +147,11 @@ def test_fig7_of_an_evaluation_without_ood_traces(tmp_path):
     epath.write_text(json.dumps(ev))
     _assert_png(plotting.plot_cv_before_collision(load_sweep(root), tmp_path / "fig7.png"))
     assert imread(tmp_path / "fig7.png").shape[0] < imread(_two_panel_fig7(tmp_path)).shape[0]
+    # evaluated without OOD speeds: an empty mapping, also one panel
+    ev["cv_before_collision_ood"] = {}
+    epath.write_text(json.dumps(ev))
+    one = plotting.plot_cv_before_collision(load_sweep(root), tmp_path / "fig7_empty.png")
+    assert imread(one).shape[0] == imread(tmp_path / "fig7.png").shape[0]
 
 
 def _two_panel_fig7(tmp_path) -> Path:
