@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from rpf_torchrl.config import AgentConfig, Config, EvaluationConfig
-from rpf_torchrl.envs import ACTION_NAMES, IntersectionConfig, IntersectionEnv
+from rpf_torchrl.envs import ACTION_NAMES, OBS_FEATURES, IntersectionConfig, IntersectionEnv
 from rpf_torchrl.modules import EnsembleQNetwork, make_gated_actor
 
 
@@ -60,6 +60,7 @@ class Episodes:
     cv_TN: np.ndarray  # c_v of the recommended action; NaN after the episode ended
     fallback_TN: np.ndarray
     action_TN: np.ndarray  # -1 after the episode ended
+    ego_speed_TN: np.ndarray  # the ego's speed [m/s] when it decided; NaN after the episode ended
 
     def cv_values(self) -> np.ndarray:
         """c_v of the recommended action at every decision of every episode."""
@@ -82,6 +83,27 @@ class Episodes:
         }
         for q in percentiles:
             out[f"cv_p{q:g}"] = float(np.percentile(cv, q)) if cv.size else float("nan")
+        return out
+
+    def cv_by_ego_motion(self, *, stopped_below: float = 1.0, top: float = 1.0) -> dict[str, Any]:
+        """c_v of the recommended action split by whether the ego stood (speed < ``stopped_below`` m/s)
+        when it decided: per group the share of decisions, mean and 99th percentile of c_v; and which
+        share of the ``top`` % highest-c_v decisions were taken standing."""
+        alive = ~np.isnan(self.cv_TN)
+        cv, speed = self.cv_TN[alive], self.ego_speed_TN[alive]
+        stopped = speed < stopped_below
+        out: dict[str, Any] = {"stopped_below_mps": stopped_below}
+        for name, sel in (("stopped", stopped), ("moving", ~stopped)):
+            out[name] = {
+                "share": float(sel.mean()) if cv.size else float("nan"),
+                "cv_mean": float(cv[sel].mean()) if sel.any() else float("nan"),
+                "cv_p99": float(np.percentile(cv[sel], 99)) if sel.any() else float("nan"),
+            }
+        if cv.size:
+            high = cv >= np.percentile(cv, 100 - top)
+            out[f"top{top:g}pct_share_stopped"] = float(stopped[high].mean())
+        else:
+            out[f"top{top:g}pct_share_stopped"] = float("nan")
         return out
 
     def cv_before_collisions(self, horizon: int = 20) -> list[list[float]]:
@@ -122,7 +144,8 @@ class TestSet:
         collision = torch.zeros(n, dtype=torch.bool)
         timeout = torch.zeros(n, dtype=torch.bool)
         length = torch.zeros(n, dtype=torch.long)
-        cvs, fallbacks, actions = [], [], []
+        cvs, fallbacks, actions, ego_speeds = [], [], [], []
+        speed_index = OBS_FEATURES.index("v_e")
         was_training = net.training
         net.eval()
         try:
@@ -133,6 +156,8 @@ class TestSet:
                     cvs.append(torch.where(alive, td["action_cv"], torch.nan))
                     fallbacks.append(td["fallback_used"] & alive)
                     actions.append(torch.where(alive, td["action"], -1))
+                    ego_speed = td["observation"][..., speed_index] * env_cfg.obs_speed_scale
+                    ego_speeds.append(torch.where(alive, ego_speed, torch.nan))
                     td = env.step(td)
                     nxt = td["next"]
                     returns += nxt["reward"].squeeze(-1) * alive
@@ -160,6 +185,7 @@ class TestSet:
             cv_TN=torch.stack(cvs).float().numpy(),
             fallback_TN=fallback_TN,
             action_TN=torch.stack(actions).numpy(),
+            ego_speed_TN=torch.stack(ego_speeds).float().numpy(),
         )
 
     def evaluate(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf,
@@ -248,6 +274,7 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
         "num_episodes": ecfg.num_episodes,
         "in_distribution": {"greedy": plain.metrics(ecfg.cv_percentiles)},
         "ood": {},
+        "cv_by_ego_motion": plain.cv_by_ego_motion(),  # in distribution, policy without the criterion
         "cv_before_collision": plain.cv_before_collisions(),
         "cv_before_collision_ood": {},  # speed -> traces, policy without the criterion
     }

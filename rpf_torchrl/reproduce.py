@@ -186,6 +186,15 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
                 for v in speeds
             },
         }
+        motion = [e["cv_by_ego_motion"] for e in rpf if "cv_by_ego_motion" in e]
+        if motion:  # where the highest c_v of the chosen action comes from (evaluations since it exists)
+            top = next(k for k in motion[0] if k.startswith("top"))
+            summary["beyond_paper"]["cv_chosen_by_ego_motion"] = {
+                "stopped_below_mps": motion[0]["stopped_below_mps"],
+                **{group: {k: _mean_std_defined([m[group][k] for m in motion]) for k in ("share", "cv_mean", "cv_p99")}
+                   for group in ("stopped", "moving")},
+                top: _mean_std_defined([m[top] for m in motion]),
+            }
     # strict JSON (no NaN/Infinity), so that any JSON reader takes it: undefined values are null
     (out_dir / "summary.json").write_text(json.dumps(_finite_or_null(summary), indent=2, allow_nan=False))
     with open(out_dir / "per_seed.csv", "w", newline="") as f:

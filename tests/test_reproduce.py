@@ -74,3 +74,13 @@ def test_min_step_leaves_unfinished_runs_out(sweep, tmp_path, capsys):
     assert s["scale"] == {"steps": 300, "seeds": 1, "seeds_per_agent": {"rpf": [1]}}
     with pytest.raises(ValueError, match="at step >= 10000"):
         find_runs(root, min_step=10_000)
+
+
+def test_summary_splits_cv_by_ego_motion(sweep, tmp_path):
+    evaluate_runs(sweep)
+    s = summarize(sweep, tmp_path)
+    motion = s["beyond_paper"]["cv_chosen_by_ego_motion"]
+    assert motion["stopped_below_mps"] == 1.0
+    shares = motion["stopped"]["share"]["mean"] + motion["moving"]["share"]["mean"]
+    assert abs(shares - 1.0) < 1e-9
+    assert 0.0 <= motion["top1pct_share_stopped"]["mean"] <= 1.0
