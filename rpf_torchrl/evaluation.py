@@ -99,11 +99,8 @@ class Episodes:
                 "cv_mean": float(cv[sel].mean()) if sel.any() else float("nan"),
                 "cv_p99": float(np.percentile(cv[sel], 99)) if sel.any() else float("nan"),
             }
-        if cv.size:
-            high = cv >= np.percentile(cv, 100 - top)
-            out[f"top{top:g}pct_share_stopped"] = float(stopped[high].mean())
-        else:
-            out[f"top{top:g}pct_share_stopped"] = float("nan")
+        top_share = float(stopped[cv >= np.percentile(cv, 100 - top)].mean()) if cv.size else float("nan")
+        out[f"top{top:g}pct_share_stopped"] = top_share
         return out
 
     def cv_before_collisions(self, horizon: int = 20) -> list[list[float]]:
