@@ -15,9 +15,9 @@ experiment_name: default   # names the folder under outputs/ that holds the runs
 
 hydra:
   run:
-    dir: outputs/${experiment_name}/${agent.name}_seed${seed}   # one folder per agent and seed
+    dir: outputs/${experiment_name}/${rpf_run_name:${agent.name},${seed},${training.seeds}}   # <agent>_seed<seed>, or <agent>_seeds0-1-.. for a population
   sweep:
     dir: outputs/${experiment_name}/multirun                    # a multirun's folder
-    subdir: ${agent.name}_seed${seed}                           # each job's folder, by agent and seed
+    subdir: ${rpf_run_name:${agent.name},${seed},${training.seeds}}  # each job's folder, by agent and seed(s)
   job:
     chdir: false           # keep the working directory; the run folder is passed explicitly

@@ -27,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from rpf_torchrl.envs.config import IntersectionConfig
 
 AGENTS = ("rpf", "dqn")
+INITS = ("torch", "xavier_normal")  # rpf_torchrl.modules.ensemble.INITS (checked equal in the tests)
 EXPLORATIONS = ("thompson", "egreedy")
 LOGGERS = ("csv", "tensorboard", "none")
 
@@ -44,8 +45,10 @@ class NetworkConfig:
     ego_hidden: int = 16
     joint_hidden: int = 64
     dueling: bool = True
+    init: str = "torch"
 
     def __post_init__(self) -> None:
+        _check(self.init in INITS, "agent.network.init", self.init, f"{INITS}")
         _check(len(self.slot_hidden) >= 1 and all(h >= 1 for h in self.slot_hidden),
                "agent.network.slot_hidden", list(self.slot_hidden), "non-empty lists of sizes >= 1")
         _check(self.ego_hidden >= 1, "agent.network.ego_hidden", self.ego_hidden, "[1, inf)")
@@ -109,8 +112,13 @@ class TrainingConfig:
     resume: bool = True
     stop_after_steps: Optional[int] = None
     num_threads: int = 1
+    seeds: Optional[List[int]] = None
 
     def __post_init__(self) -> None:
+        if self.seeds is not None:
+            seeds = list(self.seeds)
+            _check(len(seeds) >= 1 and len(set(seeds)) == len(seeds) and all(0 <= x < 2**31 for x in seeds),
+                   "training.seeds", seeds, "null or a non-empty list of distinct seeds in [0, 2**31)")
         _check(self.total_steps >= 1, "training.total_steps", self.total_steps, "[1, inf)")
         _check(self.num_envs >= 1, "training.num_envs", self.num_envs, "[1, inf)")
         _check(self.steps_per_collect >= 1, "training.steps_per_collect", self.steps_per_collect, "[1, inf)")
@@ -177,12 +185,37 @@ class Config:
 
     def __post_init__(self) -> None:
         _check(0 <= self.seed < 2**31, "seed", self.seed, "[0, 2**31)")
-        if self.seed == self.evaluation.seed:
-            raise ValueError(f"seed={self.seed} equals evaluation.seed: the test set must be disjoint from training")
+        for seed in self.seeds:
+            if seed == self.evaluation.seed:
+                raise ValueError(f"seed={seed} equals evaluation.seed: the test set must be disjoint from training")
+
+    @property
+    def seeds(self) -> list[int]:
+        """The seeds this run trains: ``training.seeds`` (a population), else ``[seed]``."""
+        return [self.seed] if self.training.seeds is None else list(self.training.seeds)
+
+    @property
+    def is_population(self) -> bool:
+        return self.training.seeds is not None
+
+
+def run_name(agent: str, seed: int, seeds: Any = None) -> str:
+    """A run folder's name: ``<agent>_seed<seed>``, or ``<agent>_seeds<s0>-<s1>-...`` for a population
+    (``training.seeds``), whose folder holds one ``<agent>_seed<s>`` folder per seed. The Hydra resolver
+    ``${rpf_run_name:${agent.name},${seed},${training.seeds}}`` of ``conf/config.yaml``.
+
+    >>> run_name("rpf", 3), run_name("dqn", 0, [0, 1, 2])
+    ('rpf_seed3', 'dqn_seeds0-1-2')
+    """
+    if seeds is None:
+        return f"{agent}_seed{seed}"
+    return f"{agent}_seeds" + "-".join(str(s) for s in seeds)
 
 
 def register_configs() -> None:
-    """Register every schema in Hydra's ConfigStore (idempotent)."""
+    """Register every schema in Hydra's ConfigStore and the run-name resolver (idempotent)."""
+    if not OmegaConf.has_resolver("rpf_run_name"):
+        OmegaConf.register_new_resolver("rpf_run_name", run_name)
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
     cs.store(group="env", name="base_env", node=IntersectionConfig)
@@ -229,5 +262,6 @@ __all__ = [
     "TrainingConfig",
     "compose",
     "register_configs",
+    "run_name",
     "to_config",
 ]

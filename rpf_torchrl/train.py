@@ -21,6 +21,7 @@ and a run killed after a checkpoint and resumed ends with the same metrics as on
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import random
@@ -41,16 +42,17 @@ from torchrl.modules import EGreedyModule
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from rpf_torchrl.config import AgentConfig, Config, to_config
+from rpf_torchrl.config import AgentConfig, Config, run_name, to_config
 from rpf_torchrl.data import BootstrapReplayBuffer
 from rpf_torchrl.envs import IntersectionEnv
 from rpf_torchrl.modules import (
     EnsembleQNetwork,
+    GroupedRNG,
     SampleEnsembleMember,
     make_dqn_actor,
-    make_ensemble_value_module,
     make_thompson_actor,
 )
+from rpf_torchrl.modules.ensemble import slice_members
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
 
 #: What the replay buffer stores of each transition (the actors' Q-values and c_v are not kept).
@@ -60,14 +62,19 @@ REPLAY_KEYS = (
     ("next", "done"), ("next", "terminated"), ("next", "truncated"),
 )
 
+#: The frozen prior p(s; θ̂_k) of every member at s and s', stored at insertion (RPF): no update runs
+#: the prior network. Stored ``[K, A]`` per transition; the loss reads the row's own member, ``[A]``.
+PRIOR_KEYS = ("prior_value", ("next", "prior_value"))
+
 #: What the loss reads of a sampled batch (the buffer gathers only these).
 LOSS_KEYS = (
     "observation", "action",
     ("next", "observation"), ("next", "action_mask"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
 )
 
-#: Offsets of the derived seeds from the run's seed (one place for every RNG of a run).
-SEED_OFFSETS = {"env": 0, "replay": 1, "member": 2}
+#: Offsets of the derived seeds from the run's seed (one place for every RNG of a run). The network is
+#: initialised from the global torch RNG seeded with ``seed + SEED_OFFSETS["network"]``.
+SEED_OFFSETS = {"env": 0, "replay": 1, "member": 2, "network": 0, "explore": 4}
 
 
 def seed_everything(seed: int) -> None:
@@ -77,53 +84,66 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def make_env(cfg: Config, *, num_envs: int, seed: int) -> TransformedEnv:
-    """The training environment: the batched simulator, the episode-return tracker and, for Thompson
-    sampling, the per-episode ensemble member ``ensemble_index``."""
+def make_env(cfg: Config, *, num_envs: int, seeds: list[int]) -> TransformedEnv:
+    """The training environment: the batched simulator (``num_envs`` rows per seed, one row group and
+    generator per seed), the episode-return tracker and, for Thompson sampling, the per-episode ensemble
+    member ``ensemble_index`` (one generator per seed)."""
     env = TransformedEnv(
-        IntersectionEnv(cfg.env, batch_size=[num_envs], seed=seed + SEED_OFFSETS["env"]),
+        IntersectionEnv(cfg.env, batch_size=[num_envs * len(seeds)],
+                        seed=[s + SEED_OFFSETS["env"] for s in seeds]),
         RewardSum(in_keys=["reward"], out_keys=["episode_reward"]),
     )
     if cfg.agent.exploration == "thompson":
         env.append_transform(
-            SampleEnsembleMember(num_members=cfg.agent.num_members, seed=seed + SEED_OFFSETS["member"])
+            SampleEnsembleMember(num_members=cfg.agent.num_members,
+                                 seed=[s + SEED_OFFSETS["member"] for s in seeds])
         )
     return env
 
 
-def make_network(agent: AgentConfig) -> EnsembleQNetwork:
-    """The ensemble Q-network of the agent (K=1, beta=0 for DQN)."""
+def make_network(agent: AgentConfig, *, seed: int | None = None) -> EnsembleQNetwork:
+    """The ensemble Q-network of one agent (K=1, beta=0 for DQN); with ``seed``, initialised from the
+    global torch RNG seeded with ``seed + SEED_OFFSETS["network"]`` (the caller's RNG state is kept)."""
     net = agent.network
-    return EnsembleQNetwork(
+    kwargs = dict(
         num_members=agent.num_members,
         prior_scale=agent.prior_scale,
         slot_hidden=list(net.slot_hidden),
         ego_hidden=net.ego_hidden,
         joint_hidden=net.joint_hidden,
         dueling=net.dueling,
+        init=net.init,
     )
+    if seed is None:
+        return EnsembleQNetwork(**kwargs)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed + SEED_OFFSETS["network"])
+        return EnsembleQNetwork(**kwargs)
 
 
-def make_actor(net: EnsembleQNetwork, agent: AgentConfig):
-    """The exploration policy: Thompson (RPF) or epsilon-greedy (DQN); returns ``(actor, egreedy)``."""
+def make_actor(net: EnsembleQNetwork, agent: AgentConfig, *, seeds: list[int] | None = None):
+    """The exploration policy: Thompson (RPF) or epsilon-greedy (DQN; with ``seeds``, one RNG stream per
+    seed of the population); returns ``(actor, egreedy)``."""
     if agent.exploration == "thompson":
         return make_thompson_actor(net), None
     actor = make_dqn_actor(
-        net, eps_init=agent.eps_init, eps_end=agent.eps_end, annealing_num_steps=agent.eps_annealing_steps
+        net, eps_init=agent.eps_init, eps_end=agent.eps_end, annealing_num_steps=agent.eps_annealing_steps,
+        seeds=None if seeds is None else [s + SEED_OFFSETS["explore"] for s in seeds],
     )
     egreedy = next(m for m in actor.modules() if isinstance(m, EGreedyModule))
     return actor, egreedy
 
 
 def make_replay_buffer(cfg: Config, *, seed: int) -> BootstrapReplayBuffer:
-    """The shared replay memory with per-member bootstrap masks."""
+    """The shared replay memory with per-member bootstrap masks (one per seed of a population)."""
+    keys = LOSS_KEYS + (PRIOR_KEYS if cfg.agent.prior_scale > 0 else ())
     return BootstrapReplayBuffer(
         capacity=cfg.training.replay_capacity,
         num_members=cfg.agent.num_members,
         p_add=cfg.agent.p_add,
         batch_size=cfg.agent.batch_size,
         seed=seed + SEED_OFFSETS["replay"],
-        sample_keys=LOSS_KEYS,
+        sample_keys=keys,
     )
 
 
@@ -141,7 +161,9 @@ def make_learner(net: EnsembleQNetwork, agent: AgentConfig):
 
 
 def resolve_run_dir(cfg: Config, run_dir: str | os.PathLike | None) -> Path:
-    """The run folder: given, else Hydra's output folder, else ``outputs/<experiment>/<agent>_seed<seed>``."""
+    """The run folder: given, else Hydra's output folder, else ``outputs/<experiment>/<run_name>``
+    (``<agent>_seed<seed>``; a population's folder ``<agent>_seeds<s0>-<s1>-..`` holds one
+    ``<agent>_seed<s>`` folder per seed, see :func:`seed_dirs`)."""
     if run_dir is not None:
         return Path(run_dir)
     try:
@@ -149,7 +171,15 @@ def resolve_run_dir(cfg: Config, run_dir: str | os.PathLike | None) -> Path:
 
         return Path(HydraConfig.get().runtime.output_dir)
     except ValueError:
-        return Path("outputs") / cfg.experiment_name / f"{cfg.agent.name}_seed{cfg.seed}"
+        return Path("outputs") / cfg.experiment_name / run_name(cfg.agent.name, cfg.seed, cfg.training.seeds)
+
+
+def seed_dirs(cfg: Config, run_dir: Path) -> list[Path]:
+    """Each seed's run folder: ``run_dir`` itself for a single run, ``run_dir/<agent>_seed<s>`` for a
+    population (each laid out as a single run's)."""
+    if not cfg.is_population:
+        return [Path(run_dir)]
+    return [Path(run_dir) / run_name(cfg.agent.name, s) for s in cfg.seeds]
 
 
 def _write_csv_atomic(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -164,6 +194,12 @@ def _write_csv_atomic(path: Path, rows: list[dict[str, Any]]) -> None:
     os.replace(tmp, path)
 
 
+def single_run_config(cfg: Config, seed: int) -> Config:
+    """The config of seed ``seed`` trained alone: what each seed of a population records in its run
+    folder (``agent.pt``, checkpoint), so population and single runs mix."""
+    return dataclasses.replace(cfg, seed=seed, training=dataclasses.replace(cfg.training, seeds=None))
+
+
 def save_agent(path: Path, net: EnsembleQNetwork, cfg: Config, step: int) -> None:
     """Write the networks only (and the config that built them), atomically."""
     tmp = path.with_suffix(".tmp")
@@ -171,121 +207,198 @@ def save_agent(path: Path, net: EnsembleQNetwork, cfg: Config, step: int) -> Non
     os.replace(tmp, path)
 
 
+def _rows(state: dict, lo: int, hi: int) -> dict:
+    """Rows ``[lo, hi)`` of every batched tensor of a state dict (a seed's environments)."""
+    return {k: v[lo:hi].clone() if isinstance(v, torch.Tensor) and v.dim() > 0 else v for k, v in state.items()}
+
+
+def _cat(states: list[dict]) -> dict:
+    """The inverse of :func:`_rows` / :func:`~rpf_torchrl.modules.ensemble.slice_members`: batched tensors
+    concatenated along dim 0 in seed order, everything else taken from the first seed."""
+    return {
+        k: torch.cat([s[k] for s in states]) if isinstance(v, torch.Tensor) and v.dim() > 0 else v
+        for k, v in states[0].items()
+    }
+
+
+def own_member(values_KMKA: torch.Tensor, num_members: int) -> torch.Tensor:
+    """``[S K, M, K, A]`` per-member values of sampled transitions → ``[S K, M, A]``, row ``j`` keeping
+    its own member's (``j mod K``): the prior of the member a member-aligned row trains."""
+    SK, M, _, A = values_KMKA.shape
+    k = (torch.arange(SK, device=values_KMKA.device) % num_members).view(SK, 1, 1, 1).expand(SK, M, 1, A)
+    return values_KMKA.gather(2, k).squeeze(2)
+
+
 class Trainer:
-    """Holds every piece of a run; :meth:`run` trains, evaluates, logs and checkpoints."""
+    """Holds every piece of a run; :meth:`run` trains, evaluates, logs and checkpoints.
+
+    A run trains S agents in lockstep (a population, ``training.seeds``; S = 1 for a single run — the
+    same code): one network of S·K members (:meth:`EnsembleQNetwork.stack` of the per-seed networks,
+    each initialised from its own seed), one environment batch of S × ``num_envs`` rows (a generator per
+    seed), one replay buffer, member sampler and exploration stream per seed, one loss and Adam over the
+    S·K members (the members share no weights and Adam is per coordinate, so this is S independent
+    learners). Each seed writes its own run folder (:func:`seed_dirs`), exactly as if trained alone.
+    """
 
     def __init__(self, cfg: Config, run_dir: Path):
         from rpf_torchrl.evaluation import TestSet
 
         self.cfg = cfg
         self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.seeds = cfg.seeds
+        self.dirs = seed_dirs(cfg, self.run_dir)
+        for d in self.dirs:
+            d.mkdir(parents=True, exist_ok=True)
         tcfg, acfg = cfg.training, cfg.agent
+        S = len(self.seeds)
         torch.set_num_threads(tcfg.num_threads)
-        seed_everything(cfg.seed)
+        seed_everything(cfg.seeds[0])
 
-        self.env = make_env(cfg, num_envs=tcfg.num_envs, seed=cfg.seed)
-        self.net = make_network(acfg)
-        self.actor, self.egreedy = make_actor(self.net, acfg)
-        self.buffer = make_replay_buffer(cfg, seed=cfg.seed)
+        self.env = make_env(cfg, num_envs=tcfg.num_envs, seeds=self.seeds)
+        self.net = EnsembleQNetwork.stack([make_network(acfg, seed=s) for s in self.seeds])
+        self.actor, self.egreedy = make_actor(self.net, acfg, seeds=self.seeds)
+        self.buffers = [make_replay_buffer(cfg, seed=s) for s in self.seeds]
         self.loss, self.updater, self.optim = make_learner(self.net, acfg)
         self.collector = Collector(
             self.env,
             self.actor,
-            frames_per_batch=tcfg.num_envs * tcfg.steps_per_collect,
+            frames_per_batch=S * tcfg.num_envs * tcfg.steps_per_collect,
             total_frames=-1,
             exploration_type=ExplorationType.RANDOM,
             split_trajs=False,
             auto_register_policy_transforms=False,
         )
         self.test_set = TestSet(cfg.env, cfg.evaluation)
-        self.steps = 0
-        self.updates = 0
-        self.episodes = 0
-        self.eval_rows: list[dict[str, Any]] = []
-        self.train_rows: list[dict[str, Any]] = []
-        self._window: dict[str, list[float]] = {"return": [], "success": [], "collision": [], "loss": []}
+        self.steps = 0  # environment steps of each seed
+        self.updates = 0  # updates of each seed's members
+        self.episodes = [0] * S
+        self.eval_rows: list[list[dict[str, Any]]] = [[] for _ in self.seeds]
+        self.train_rows: list[list[dict[str, Any]]] = [[] for _ in self.seeds]
+        self._windows = [{"return": [], "success": [], "collision": [], "loss": []} for _ in self.seeds]
         self.wall_time = 0.0
-        self.logger = None
+        self.loggers: list = []
+        self._logger_states: list = [None] * S
+
+    # ------------------------------------------------------------------ per-seed state
+    def _seed_state(self, i: int) -> dict[str, Any]:
+        """Seed ``i``'s whole state, laid out as a single run of that seed (so either can resume it)."""
+        K, n = self.cfg.agent.num_members, self.cfg.training.num_envs
+        optim = self.optim.state_dict()
+        optim["state"] = {p: slice_members(st, i, K) for p, st in optim["state"].items()}
+        env_state = _rows(self.env.base_env.state_dict(), i * n, (i + 1) * n)
+        extra = env_state.pop("_extra_state")
+        env_state["_extra_state"] = {**extra, "rng_state": [extra["rng_state"][i]]}
+        state = {
+            "net": slice_members(self.net.state_dict(), i, K),
+            "loss": slice_members(self.loss.state_dict(), i, K),
+            "optim": optim,
+            "updater_counter": self.updater.counter,
+            "env": env_state,
+            "carrier": self.collector._carrier[i * n : (i + 1) * n].clone(),
+            "counters": {"steps": self.steps, "updates": self.updates, "episodes": self.episodes[i]},
+            "wall_time": self.wall_time,
+            "eval_rows": self.eval_rows[i],
+            "train_rows": self.train_rows[i],
+            "window": self._windows[i],
+            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+            "logger": self.loggers[i].state_dict() if self.loggers and self.loggers[i] is not None else None,
+            "config": asdict(single_run_config(self.cfg, self.seeds[i])),
+        }
+        member = self._member_sampler()
+        if member is not None:
+            state["member_rng"] = member.get_extra_state()["generator_state"][i]
+        if self.egreedy is not None:
+            state["explore"] = {"eps": self.egreedy.eps.clone(), "rng_state": self._grouped_rng()._states[i].clone()}
+        return state
+
+    def _load_seed_states(self, states: list[dict[str, Any]]) -> None:
+        """Restore every seed from its single-run-shaped state (the inverse of :meth:`_seed_state`)."""
+        self.net.load_state_dict(_cat([s["net"] for s in states]))
+        self.loss.load_state_dict(_cat([s["loss"] for s in states]))
+        optim = states[0]["optim"]
+        optim["state"] = {p: _cat([s["optim"]["state"][p] for s in states]) for p in optim["state"]}
+        self.optim.load_state_dict(optim)
+        self.updater.counter = states[0]["updater_counter"]
+        env_state = _cat([s["env"] for s in states])
+        env_state["_extra_state"] = {**states[0]["env"]["_extra_state"],
+                                     "rng_state": [s["env"]["_extra_state"]["rng_state"][0] for s in states]}
+        self.env.base_env.load_state_dict(env_state)
+        self.collector._carrier.update(torch.cat([s["carrier"] for s in states]))
+        member = self._member_sampler()
+        if member is not None:
+            member.set_extra_state({"generator_state": [s["member_rng"] for s in states]})
+        if self.egreedy is not None:
+            self.egreedy.eps.copy_(states[0]["explore"]["eps"])
+            self._grouped_rng().set_extra_state({"rng_states": [s["explore"]["rng_state"] for s in states]})
+        c = states[0]["counters"]
+        self.steps, self.updates = c["steps"], c["updates"]
+        self.episodes = [s["counters"]["episodes"] for s in states]
+        self.wall_time = states[0]["wall_time"]
+        self.eval_rows = [s["eval_rows"] for s in states]
+        self.train_rows = [s["train_rows"] for s in states]
+        self._windows = [s["window"] for s in states]
+        rng = states[0]["rng"]
+        torch.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        self._logger_states = [s["logger"] for s in states]
+
+    def _member_sampler(self) -> SampleEnsembleMember | None:
+        return next((t for t in self.env.transform.modules() if isinstance(t, SampleEnsembleMember)), None)
+
+    def _grouped_rng(self) -> GroupedRNG:
+        return next(m for m in self.actor.modules() if isinstance(m, GroupedRNG))
 
     # ------------------------------------------------------------------ checkpoints
-    @property
-    def checkpoint_dir(self) -> Path:
-        return self.run_dir / "checkpoint"
-
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "net": self.net.state_dict(),
-            "loss": self.loss.state_dict(),
-            "optim": self.optim.state_dict(),
-            "updater_counter": self.updater.counter,
-            "actor": self.actor.state_dict(),
-            # TransformedEnv.state_dict() holds only the transforms: save the simulator's own state too
-            "env": self.env.base_env.state_dict(),
-            "env_transforms": self.env.transform.state_dict(),
-            "carrier": self.collector._carrier.clone(),
-            "counters": {"steps": self.steps, "updates": self.updates, "episodes": self.episodes},
-            "wall_time": self.wall_time,
-            "eval_rows": self.eval_rows,
-            "train_rows": self.train_rows,
-            "window": self._window,
-            "rng": {
-                "torch": torch.get_rng_state(),
-                "numpy": np.random.get_state(),
-                "python": random.getstate(),
-            },
-            "logger": self.logger.state_dict() if self.logger is not None else None,
-            "config": asdict(self.cfg),
-        }
+    def checkpoint_dir(self, i: int = 0) -> Path:
+        return self.dirs[i] / "checkpoint"
 
     def save_checkpoint(self) -> None:
-        """Write the checkpoint atomically: build it aside, then swap folders."""
-        tmp = self.run_dir / "checkpoint.tmp"
-        old = self.run_dir / "checkpoint.old"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        torch.save(self.state_dict(), tmp / "state.pt")
-        self.buffer.dumps(tmp / "replay")
-        if self.checkpoint_dir.exists():
-            os.replace(self.checkpoint_dir, old)
-        os.replace(tmp, self.checkpoint_dir)
-        shutil.rmtree(old, ignore_errors=True)
+        """Write every seed's checkpoint atomically: build it aside, then swap folders."""
+        for i, d in enumerate(self.dirs):
+            tmp, old = d / "checkpoint.tmp", d / "checkpoint.old"
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir()
+            torch.save(self._seed_state(i), tmp / "state.pt")
+            self.buffers[i].dumps(tmp / "replay")
+            if self.checkpoint_dir(i).exists():
+                os.replace(self.checkpoint_dir(i), old)
+            os.replace(tmp, self.checkpoint_dir(i))
+            shutil.rmtree(old, ignore_errors=True)
 
     def load_checkpoint(self) -> bool:
-        """Restore from ``checkpoint/`` (or a half-swapped ``checkpoint.old/``); False if there is none."""
-        ckpt = self.checkpoint_dir
-        if not (ckpt / "state.pt").exists():
-            ckpt = self.run_dir / "checkpoint.old"
+        """Restore every seed from its ``checkpoint/`` (or a half-swapped ``checkpoint.old/``); False if
+        no seed has one. Every seed must have one, of the same step, written by the same config."""
+        found = []
+        for i, d in enumerate(self.dirs):
+            ckpt = self.checkpoint_dir(i)
             if not (ckpt / "state.pt").exists():
-                return False
-        state = torch.load(ckpt / "state.pt", weights_only=False)
-        saved_cfg = state["config"]
-        if saved_cfg["agent"] != asdict(self.cfg.agent) or saved_cfg["env"] != asdict(self.cfg.env):
-            raise ValueError(
-                f"the checkpoint in {ckpt} was written by a different agent/env config; "
-                "use another run folder or training.resume=false"
-            )
-        self.net.load_state_dict(state["net"])
-        self.loss.load_state_dict(state["loss"])
-        self.optim.load_state_dict(state["optim"])
-        self.updater.counter = state["updater_counter"]
-        self.actor.load_state_dict(state["actor"])
-        self.env.base_env.load_state_dict(state["env"])
-        self.env.transform.load_state_dict(state["env_transforms"])
-        self.collector._carrier.update(state["carrier"])
-        self.buffer.loads(ckpt / "replay")
-        c = state["counters"]
-        self.steps, self.updates, self.episodes = c["steps"], c["updates"], c["episodes"]
-        self.wall_time = state["wall_time"]
-        self.eval_rows, self.train_rows, self._window = state["eval_rows"], state["train_rows"], state["window"]
-        torch.set_rng_state(state["rng"]["torch"])
-        np.random.set_state(state["rng"]["numpy"])
-        random.setstate(state["rng"]["python"])
-        self._logger_state = state["logger"]
+                ckpt = d / "checkpoint.old"
+            found.append(ckpt if (ckpt / "state.pt").exists() else None)
+        if not any(found):
+            return False
+        missing = [str(d) for d, c in zip(self.dirs, found) if c is None]
+        if missing:
+            raise ValueError(f"no checkpoint in {', '.join(missing)} while the population's other seeds have one; "
+                             "use another run folder or training.resume=false")
+        states = [torch.load(c / "state.pt", weights_only=False) for c in found]
+        for i, (ckpt, state) in enumerate(zip(found, states)):
+            saved, want = state["config"], asdict(single_run_config(self.cfg, self.seeds[i]))
+            if any(saved[k] != want[k] for k in ("agent", "env", "seed")):
+                raise ValueError(
+                    f"the checkpoint in {ckpt} was written by a different agent/env config or seed; "
+                    "use another run folder or training.resume=false"
+                )
+        steps = {s["counters"]["steps"] for s in states}
+        if len(steps) != 1:
+            raise ValueError(f"the population's checkpoints are at different steps {sorted(steps)}: {found}")
+        self._load_seed_states(states)
+        for buffer, ckpt in zip(self.buffers, found):
+            buffer.loads(ckpt / "replay")
         return True
 
     # ------------------------------------------------------------------ the loop
-    def _make_logger(self, state: dict | None):
+    def _make_logger(self, i: int, state: dict | None):
         backend = self.cfg.logger.backend
         if backend == "none":
             return None
@@ -294,83 +407,122 @@ class Trainer:
 
             if importlib.util.find_spec("tensorboard") is None:
                 raise ImportError("logger=tensorboard needs the tensorboard package: pip install -e '.[tensorboard]'")
-        return get_logger(backend, logger_name=str(self.run_dir), experiment_name="logs", state_dict=state)
+        return get_logger(backend, logger_name=str(self.dirs[i]), experiment_name="logs", state_dict=state)
 
-    def _log(self, row: dict[str, Any]) -> None:
-        """Send a metrics row (``step`` and named metrics) to the TorchRL logger."""
-        if self.logger is not None:
+    def _log(self, i: int, row: dict[str, Any]) -> None:
+        """Send a metrics row (``step`` and named metrics) to seed ``i``'s TorchRL logger."""
+        if self.loggers[i] is not None:
             for k, v in row.items():
                 if k != "step":
-                    self.logger.log_scalar(k, float(v), step=row["step"])
+                    self.loggers[i].log_scalar(k, float(v), step=row["step"])
 
-    def evaluate(self) -> dict[str, float]:
-        """Evaluate the current greedy policy on the fixed test set (no confidence criterion)."""
-        metrics = self.test_set.evaluate(self.net, cv_safe=math.inf)
-        row = {"step": self.steps, **{f"eval/{k}": v for k, v in metrics.items()}}
-        self.eval_rows.append(row)
-        _write_csv_atomic(self.run_dir / "metrics.csv", self.eval_rows)
-        self._log(row)
-        save_agent(self.run_dir / "agent.pt", self.net, self.cfg, self.steps)
-        return row
+    def evaluate(self) -> list[dict[str, float]]:
+        """Evaluate each seed's current greedy policy on the fixed test set (no confidence criterion)."""
+        rows = []
+        for i, d in enumerate(self.dirs):
+            net = self.net.agent(i)
+            metrics = self.test_set.evaluate(net, cv_safe=math.inf)
+            row = {"step": self.steps, **{f"eval/{k}": v for k, v in metrics.items()}}
+            self.eval_rows[i].append(row)
+            _write_csv_atomic(d / "metrics.csv", self.eval_rows[i])
+            self._log(i, row)
+            save_agent(d / "agent.pt", net, single_run_config(self.cfg, self.seeds[i]), self.steps)
+            rows.append(row)
+        return rows
+
+    def _store(self, data: TensorDict) -> None:
+        """Store a collector batch ``[S n, T]``: seed ``i``'s rows ``[i n, (i+1) n)`` go to its buffer,
+        flattened as a single run's; with a prior, p(s) and p(s') of every member of the seed go along."""
+        S = len(self.seeds)
+        data = data.select(*REPLAY_KEYS).reshape(S, -1)
+        if self.net.prior is not None:
+            obs = torch.stack([data["observation"], data["next", "observation"]], 1)  # [S, 2, nT, O]
+            p = self.net.prior_values(obs.reshape(-1, obs.shape[-1]))  # seed-grouped rows
+            p = p.view(S, 2, data.shape[1], *p.shape[1:])
+            data.set(PRIOR_KEYS[0], p[:, 0])
+            data.set(PRIOR_KEYS[1], p[:, 1])
+        for buffer, part in zip(self.buffers, data.unbind(0)):
+            buffer.extend(part)
+
+    def _sample(self) -> TensorDict:
+        """One member-aligned batch ``[S K, M]``: each seed's ``[K, M]`` from its own buffer."""
+        batch = torch.cat([b.sample() for b in self.buffers], 0) if len(self.buffers) > 1 else self.buffers[0].sample()
+        if self.net.prior is not None:
+            for key in PRIOR_KEYS:
+                batch.set(key, own_member(batch.get(key), self.cfg.agent.num_members))
+        return batch
 
     def _update(self, n: int) -> None:
+        loss_td = None
         for _ in range(n):
-            loss_td = update_step(self.buffer, self.loss, self.optim, self.updater)
+            loss_td = update_step(self._sample(), self.loss, self.optim, self.updater)
             self.updates += 1
-        if n:
-            self._window["loss"].append(float(loss_td["loss"].detach()))
+        if loss_td is not None:
+            per_seed = loss_td["loss_per_member"].view(len(self.seeds), -1).sum(1).tolist()
+            for w, v in zip(self._windows, per_seed):
+                w["loss"].append(v)
 
     def _record_episodes(self, data: TensorDict) -> None:
-        done = data["next", "done"].squeeze(-1)
-        if not bool(done.any()):
+        S = len(self.seeds)
+        done_S = data["next", "done"].reshape(S, -1)
+        if not bool(done_S.any()):
             return
-        self.episodes += int(done.sum())
-        self._window["return"] += data["next", "episode_reward"][done].squeeze(-1).tolist()
-        self._window["success"] += data["next", "goal_reached"][done].squeeze(-1).float().tolist()
-        self._window["collision"] += data["next", "collision"][done].squeeze(-1).float().tolist()
+        ret_S = data["next", "episode_reward"].reshape(S, -1)
+        goal_S = data["next", "goal_reached"].reshape(S, -1)
+        coll_S = data["next", "collision"].reshape(S, -1)
+        for i in range(S):
+            done = done_S[i]
+            self.episodes[i] += int(done.sum())
+            self._windows[i]["return"] += ret_S[i][done].tolist()
+            self._windows[i]["success"] += goal_S[i][done].float().tolist()
+            self._windows[i]["collision"] += coll_S[i][done].float().tolist()
 
-    def _flush_train_log(self, steps_per_second: float) -> dict[str, float]:
-        w = self._window
-        row: dict[str, Any] = {"step": self.steps}
-        if w["return"]:
-            row["train/episode_return"] = float(np.mean(w["return"]))
-            row["train/success_rate"] = float(np.mean(w["success"]))
-            row["train/collision_rate"] = float(np.mean(w["collision"]))
-        if w["loss"]:
-            row["train/loss"] = float(np.mean(w["loss"]))
-        row["train/episodes"] = self.episodes
-        row["train/updates"] = self.updates
-        if self.egreedy is not None:
-            row["train/epsilon"] = float(self.egreedy.eps)
-        row["time/steps_per_second"] = steps_per_second
-        row["time/elapsed_s"] = self.wall_time
-        for v in w.values():
-            v.clear()
-        self.train_rows.append(row)
-        _write_csv_atomic(self.run_dir / "train_log.csv", self.train_rows)
-        self._log(row)
-        return row
+    def _flush_train_log(self, steps_per_second: float) -> None:
+        for i, (w, d) in enumerate(zip(self._windows, self.dirs)):
+            row: dict[str, Any] = {"step": self.steps}
+            if w["return"]:
+                row["train/episode_return"] = float(np.mean(w["return"]))
+                row["train/success_rate"] = float(np.mean(w["success"]))
+                row["train/collision_rate"] = float(np.mean(w["collision"]))
+            if w["loss"]:
+                row["train/loss"] = float(np.mean(w["loss"]))
+            row["train/episodes"] = self.episodes[i]
+            row["train/updates"] = self.updates
+            if self.egreedy is not None:
+                row["train/epsilon"] = float(self.egreedy.eps)
+            row["time/steps_per_second"] = steps_per_second
+            row["time/elapsed_s"] = self.wall_time
+            for v in w.values():
+                v.clear()
+            self.train_rows[i].append(row)
+            _write_csv_atomic(d / "train_log.csv", self.train_rows[i])
+            self._log(i, row)
 
-    def run(self) -> dict[str, Any]:
+    def run(self) -> list[dict[str, Any]] | dict[str, Any]:
+        """Train to ``training.total_steps``; returns the last evaluation's metrics (a list, one per seed,
+        for a population)."""
         tcfg, ecfg = self.cfg.training, self.cfg.evaluation
         resumed = tcfg.resume and self.load_checkpoint()
-        self.logger = self._make_logger(getattr(self, "_logger_state", None) if resumed else None)
-        if self.logger is not None and not resumed:
-            self.logger.log_hparams(OmegaConf.create(asdict(self.cfg)))
-        if not self.eval_rows:
-            self.evaluate()  # the untrained agent, at step 0
+        self.loggers = [self._make_logger(i, self._logger_states[i] if resumed else None) for i in range(len(self.dirs))]
+        if not resumed:
+            for i, logger in enumerate(self.loggers):
+                if logger is not None:
+                    logger.log_hparams(OmegaConf.create(asdict(single_run_config(self.cfg, self.seeds[i]))))
+        if not self.eval_rows[0]:
+            self.evaluate()  # the untrained agents, at step 0
         stop_at = tcfg.total_steps if tcfg.stop_after_steps is None else min(tcfg.total_steps, tcfg.stop_after_steps)
         last_log_time, last_log_steps = time.perf_counter(), self.steps
+        S = len(self.seeds)
         bar = tqdm(total=tcfg.total_steps, initial=self.steps, disable=not self.cfg.logger.progress_bar,
                    unit="step", dynamic_ncols=True)
         try:
             collect = iter(self.collector)
             while self.steps < stop_at:
                 t0 = time.perf_counter()
-                data = next(collect).reshape(-1)
-                self.buffer.extend(data.select(*REPLAY_KEYS))
+                data = next(collect)
+                self._store(data)
                 self._record_episodes(data)
-                n_new = data.numel()
+                n_new = data.numel() // S  # per seed
                 prev = self.steps
                 self.steps += n_new
                 if self.egreedy is not None:
@@ -379,14 +531,14 @@ class Trainer:
                 self._update(due - self.updates)
                 self.wall_time += time.perf_counter() - t0
                 bar.update(n_new)
-                if self.steps // self.cfg.logger.log_interval > prev // self.cfg.logger.log_interval:
+                log_due = self.steps // self.cfg.logger.log_interval > prev // self.cfg.logger.log_interval
+                if log_due:
                     now = time.perf_counter()
-                    sps = (self.steps - last_log_steps) / max(now - last_log_time, 1e-9)
-                    self._flush_train_log(sps)
+                    self._flush_train_log((self.steps - last_log_steps) / max(now - last_log_time, 1e-9))
                 if self.steps // ecfg.interval > prev // ecfg.interval or self.steps >= tcfg.total_steps:
-                    row = self.evaluate()
-                    bar.set_postfix(success=f"{row['eval/success_rate']:.2f}")
-                if self.steps // self.cfg.logger.log_interval > prev // self.cfg.logger.log_interval:
+                    rows = self.evaluate()
+                    bar.set_postfix(success="/".join(f"{r['eval/success_rate']:.2f}" for r in rows))
+                if log_due:
                     last_log_time, last_log_steps = time.perf_counter(), self.steps  # windows exclude evaluations
                 if (self.steps // tcfg.checkpoint_interval > prev // tcfg.checkpoint_interval
                         or self.steps >= tcfg.total_steps):
@@ -394,21 +546,24 @@ class Trainer:
         finally:
             bar.close()
             self.collector.shutdown()
-        final = dict(self.eval_rows[-1])
-        final["steps"] = self.steps
-        final["updates"] = self.updates
-        final["run_dir"] = str(self.run_dir)
-        return final
+        finals = []
+        for i, d in enumerate(self.dirs):
+            final = dict(self.eval_rows[i][-1])
+            final.update(steps=self.steps, updates=self.updates, run_dir=str(d), seed=self.seeds[i])
+            finals.append(final)
+        return finals if self.cfg.is_population else finals[0]
 
 
 def train(cfg: DictConfig | Config, run_dir: str | os.PathLike | None = None) -> dict[str, Any]:
-    """Validate the config (before anything is built), then train; returns the last evaluation's metrics."""
+    """Validate the config (before anything is built), then train; returns the last evaluation's metrics
+    (for a population, ``training.seeds``, a list with one entry per seed)."""
     config = to_config(cfg)
     trainer = Trainer(config, resolve_run_dir(config, run_dir))
     return trainer.run()
 
 
 __all__ = [
+    "PRIOR_KEYS",
     "REPLAY_KEYS",
     "SEED_OFFSETS",
     "Trainer",
@@ -419,6 +574,9 @@ __all__ = [
     "make_replay_buffer",
     "resolve_run_dir",
     "save_agent",
+    "own_member",
+    "seed_dirs",
     "seed_everything",
+    "single_run_config",
     "train",
 ]

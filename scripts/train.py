@@ -18,7 +18,8 @@ from rpf_torchrl.train import train
 def main(cfg: DictConfig) -> float:
     print(OmegaConf.to_yaml(cfg, resolve=True))
     final = train(cfg)
-    print({k: v for k, v in final.items() if k.startswith("eval/") or k in ("steps", "run_dir")})
+    for f in final if isinstance(final, list) else [final]:
+        print({k: v for k, v in f.items() if k.startswith("eval/") or k in ("steps", "run_dir")})
     return final["eval/return"]
 
 

@@ -13,3 +13,4 @@ checkpoint_interval: 200   # steps between checkpoints
 resume: true               # continue from an existing checkpoint
 stop_after_steps: null     # stop early as if killed (tests)
 num_threads: 1             # torch threads
+seeds: null                # a population's seeds (null: the single seed `seed`)

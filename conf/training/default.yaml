@@ -5,7 +5,7 @@ defaults:
 
 total_steps: 3000000       # environment steps (decisions) of the run
 num_envs: 1                # environments stepped together by the collector (the paper: 1)
-steps_per_collect: 50      # steps per environment in one collector batch
+steps_per_collect: 1       # steps per environment in one collector batch (Algorithm 1: 1 step, then 1 update)
 learning_starts: 50000     # no update before this many steps (N_start)
 replay_capacity: 500000    # replay memory size (M_replay)
 updates_per_step: 1.0      # updates of every member per environment step (Algorithm 1: 1)
@@ -13,3 +13,4 @@ checkpoint_interval: 100000  # steps between checkpoints (multiple of num_envs*s
 resume: true               # continue from the run folder's checkpoint if there is one
 stop_after_steps: null     # stop (as if killed) after this many steps, without a final checkpoint; for tests
 num_threads: 1             # torch intra-op threads per run (a multirun of 2 jobs uses both cores)
+seeds: null                # a population: train these seeds in lockstep in one process (overrides seed), e.g. [0,1,2,3,4]

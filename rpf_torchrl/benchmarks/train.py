@@ -10,17 +10,27 @@ from __future__ import annotations
 
 import argparse
 import tempfile
+from typing import Sequence
 
 from rpf_torchrl.config import compose, to_config
 from rpf_torchrl.train import Trainer
 
 
 def measure(
-    agent: str, *, steps: int, warmup: int, num_envs: int, steps_per_collect: int, overrides: list[str] = ()
+    agent: str,
+    *,
+    steps: int,
+    warmup: int,
+    num_envs: int,
+    steps_per_collect: int,
+    seeds: Sequence[int] | None = None,
+    overrides: Sequence[str] = (),
 ) -> float:
-    """Steps per second of the training loop, with updates, after ``warmup`` steps without them
-    (``overrides``: further Hydra overrides, e.g. ``training.updates_per_step=0.25``)."""
+    """Environment steps per second of the training loop, with updates, after ``warmup`` steps without
+    them, summed over the seeds of a population (``seeds``; ``None``: one run of seed 0);
+    ``overrides``: further Hydra overrides, e.g. ``training.updates_per_step=0.25``."""
     batch = num_envs * steps_per_collect
+    pop = [] if seeds is None else [f"training.seeds=[{','.join(str(s) for s in seeds)}]"]
     cfg = to_config(compose([
         f"agent={agent}",
         f"training.total_steps={warmup + steps}",
@@ -33,13 +43,15 @@ def measure(
         "logger.progress_bar=false",
         f"evaluation.interval={10**9}",
         "evaluation.num_episodes=1",
+        *pop,
         *overrides,
     ]))
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, tmp)
         trainer.run()
-        rows = [r for r in trainer.train_rows if r["step"] > warmup]
-    return sum(r["time/steps_per_second"] for r in rows) / len(rows)
+        rows = [r for r in trainer.train_rows[0] if r["step"] > warmup]
+    per_seed = sum(r["time/steps_per_second"] for r in rows) / len(rows)
+    return per_seed * len(trainer.seeds)
 
 
 def main(argv=None) -> dict[str, float]:
@@ -47,7 +59,7 @@ def main(argv=None) -> dict[str, float]:
     p.add_argument("--steps", type=int, default=4000, help="timed steps (with updates) per agent")
     p.add_argument("--warmup", type=int, default=1000, help="steps before updates start (not timed)")
     p.add_argument("--num-envs", type=int, default=1)
-    p.add_argument("--steps-per-collect", type=int, default=50)
+    p.add_argument("--steps-per-collect", type=int, default=1)
     p.add_argument("overrides", nargs="*", help="Hydra overrides for both agents, e.g. agent.batch_size=128")
     a = p.parse_args(argv)
     out = {}

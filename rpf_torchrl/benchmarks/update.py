@@ -3,9 +3,10 @@
 Figures (each an update = sample a member-aligned batch from a replay buffer, loss, backward, Adam step,
 target-updater step):
 
-* ``batched K``   one K-member update, all members in one batched computation ([K, M] batch), with the
-                  loss's analytic gradients (``EnsembleDQNLoss.loss_and_grad``, the training default);
-* ``autograd K``  the same update with autograd (``analytic_grad=False``; peer of ``batched K``);
+* ``batched K``   one K-member update, all members in one batched computation ([K, M] batch), the
+                  frozen prior's values read from the batch (stored at insertion: the training default);
+* ``prior run K`` the same update running the prior network on the sampled states instead (peer of
+                  ``batched K``; its batch gathers the stored priors too, which it does not use);
 * ``loop K×1``    the same work as a Python loop over K separate K=1 networks, each with its own
                   loss and optimiser (peer of ``batched K``; target: batched ≥ 4× faster);
 * ``single K=1``  one K=1 update (peer of ``batched K``; target: ``batched K`` ≤ 2× it);
@@ -35,13 +36,18 @@ from tensordict import TensorDict
 from rpf_torchrl.data import BootstrapReplayBuffer
 from rpf_torchrl.modules import EnsembleQNetwork
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
+from rpf_torchrl.train import PRIOR_KEYS, own_member
 
 OBS_DIM, N_ACTIONS = 27, 6
 
 
-def synthetic_transitions(n: int, *, generator: torch.Generator) -> TensorDict:
-    """``n`` random transitions with the env's keys and shapes (observations in [-1, 1])."""
+def synthetic_transitions(n: int, *, generator: torch.Generator, prior_members: int = 0) -> TensorDict:
+    """``n`` random transitions with the env's keys and shapes (observations in [-1, 1]); with
+    ``prior_members`` K > 0 also stored prior values ``[n, K, A]`` at s and s' (what training stores)."""
     g = generator
+    priors = {}
+    if prior_members:
+        priors = {key: torch.randn(n, prior_members, N_ACTIONS, generator=g) for key in PRIOR_KEYS}
 
     def obs():
         return torch.rand(n, OBS_DIM, generator=g) * 2 - 1
@@ -67,17 +73,18 @@ def synthetic_transitions(n: int, *, generator: torch.Generator) -> TensorDict:
             ("next", "truncated"): flag(),
             ("next", "collision"): flag(),
             ("next", "goal_reached"): flag(),
+            **priors,
         },
         batch_size=[n],
     )
 
 
-def fill(rb: BootstrapReplayBuffer, n: int, *, seed: int, chunk: int = 100_000) -> None:
+def fill(rb: BootstrapReplayBuffer, n: int, *, seed: int, chunk: int = 100_000, prior_members: int = 0) -> None:
     g = torch.Generator().manual_seed(seed)
     done = 0
     while done < n:
         m = min(chunk, n - done)
-        rb.extend(synthetic_transitions(m, generator=g))
+        rb.extend(synthetic_transitions(m, generator=g, prior_members=prior_members))
         done += m
 
 
@@ -92,16 +99,20 @@ class _Agent:
         lr: float,
         interval: int,
         prior_scale: float = 1.0,
-        analytic_grad: bool = True,
+        stored_prior: bool = False,
     ) -> None:
         self.net = EnsembleQNetwork(num_members=num_members, prior_scale=prior_scale)
-        self.loss, self.updater, self.optim = make_loss_and_updater(
-            self.net, lr=lr, target_update_interval=interval, analytic_grad=analytic_grad
-        )
+        self.loss, self.updater, self.optim = make_loss_and_updater(self.net, lr=lr, target_update_interval=interval)
         self.rb = rb
+        self.stored_prior = stored_prior
 
     def update(self) -> None:
-        update_step(self.rb, self.loss, self.optim, self.updater)
+        batch = self.rb.sample()
+        for key in PRIOR_KEYS:
+            value = batch.pop(key, None)
+            if self.stored_prior:
+                batch.set(key, own_member(value, self.net.num_members))
+        update_step(batch, self.loss, self.optim, self.updater)
 
 
 def _time(fn: Callable[[], object]) -> float:
@@ -128,7 +139,7 @@ def run(
 
     t0 = time.perf_counter()
     big = BootstrapReplayBuffer(capacity=capacity, num_members=K, p_add=0.5, batch_size=M, seed=seed)
-    fill(big, capacity, seed=seed)
+    fill(big, capacity, seed=seed, prior_members=K)
     # K=1 buffer of the same size for the single update and the loop (shared by the loop's members:
     # sampling from one buffer per member would cost the same).
     small = BootstrapReplayBuffer(capacity=capacity, num_members=1, p_add=0.5, batch_size=M, seed=seed + 1)
@@ -136,10 +147,11 @@ def run(
     fill_s = time.perf_counter() - t0
 
     interval = 20_000
-    batched = _Agent(K, big, lr=5e-4, interval=interval)
-    autograd = _Agent(K, big, lr=5e-4, interval=interval, analytic_grad=False)
+    batched = _Agent(K, big, lr=5e-4, interval=interval, stored_prior=True)
+    prior_run = _Agent(K, big, lr=5e-4, interval=interval)
     # sample only what the loss reads (everything stays stored)
-    big.sample_keys = small.sample_keys = list(batched.loss.in_keys)
+    big.sample_keys = list(batched.loss.in_keys) + list(PRIOR_KEYS)
+    small.sample_keys = list(batched.loss.in_keys)
     loop = [_Agent(1, small, lr=5e-4, interval=interval) for _ in range(K)]
     single = _Agent(1, small, lr=5e-4, interval=interval)
     # informational: the DQN baseline's update (K=1, no prior, p_add=1)
@@ -154,7 +166,7 @@ def run(
 
     figures: dict[str, Callable[[], object]] = {
         f"batched K={K}": batched.update,
-        f"autograd K={K}": autograd.update,
+        f"prior run K={K}": prior_run.update,
         f"loop {K}×(K=1)": loop_update,
         "single K=1": single.update,
         f"sample [{K},{M}] from {len(big):,}": big.sample,
@@ -177,7 +189,7 @@ def run(
 
     rows = [
         (names[0], stats[names[0]], "", ""),
-        (names[1], stats[names[1]], f"analytic is {ag / b:.2f}× faster", "(information)"),
+        (names[1], stats[names[1]], f"stored prior is {ag / b:.2f}× faster", "(information)"),
         (names[2], stats[names[2]], f"batched is {lp / b:.1f}× faster", verdict("≥ 4×", lp / b >= 4)),
         (names[3], stats[names[3]], f"batched costs {b / s1:.2f}× it", verdict("≤ 2×", b / s1 <= 2)),
         (names[4], stats[names[4]], f"{100 * smp / b:.1f}% of a batched update", verdict("< 10%", smp / b < 0.10)),

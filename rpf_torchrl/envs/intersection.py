@@ -85,7 +85,9 @@ class IntersectionEnv(EnvBase):
 
     Keyword Args:
         batch_size (sequence of int, optional): batch of environments, ``[]`` (default) or e.g. ``[64]``.
-        seed (int, optional): seed of the env's own ``torch.Generator``.
+        seed (int or list of int, optional): seed of the env's own ``torch.Generator``; a list of S
+            seeds splits the rows into S contiguous groups with a generator each, group g drawing the
+            same episodes as an env of ``B / S`` rows seeded with ``seed[g]`` (population training).
         device (torch.device, optional): device of all tensors (default CPU).
         **overrides: fields of :class:`IntersectionConfig`, e.g. ``ood_speed=15.0``.
 
@@ -145,7 +147,7 @@ class IntersectionEnv(EnvBase):
         super().__init__(device=device, batch_size=batch_size)
         self.config = cfg
         self._nb = int(math.prod(batch_size)) if len(batch_size) else 1
-        self._generator = torch.Generator(device=device)
+        self._generators = [torch.Generator(device=device)]
         self._phase = 0
         self._schedule = [int(s) for s in cfg.substep_schedule]
         self._make_constants()
@@ -324,23 +326,34 @@ class IntersectionEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ seeding / checkpointing
-    def _set_seed(self, seed: Optional[int]) -> None:
+    def _set_seed(self, seed) -> None:
         if seed is None:
             seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self._generator.manual_seed(int(seed) % (2**63))
+        seeds = [seed] if isinstance(seed, int) else list(seed)
+        if len(seeds) < 1 or self._nb % len(seeds):
+            raise ValueError(f"seed: {len(seeds)} group seeds do not split the batch of {self._nb} rows evenly")
+        self._generators = [torch.Generator(device=self.device) for _ in seeds]
+        for g, s in zip(self._generators, seeds):
+            g.manual_seed(int(s) % (2**63))
 
-    def get_rng_state(self) -> torch.Tensor:
-        """State of the env's generator (also part of ``state_dict()``)."""
-        return self._generator.get_state()
+    @property
+    def num_groups(self) -> int:
+        """Number of row groups with their own generator (``len(seed)`` for a list of seeds, else 1)."""
+        return len(self._generators)
 
-    def set_rng_state(self, state: torch.Tensor) -> None:
-        self._generator.set_state(state)
+    def get_rng_state(self) -> list:
+        """States of the env's generators, one per row group (also part of ``state_dict()``)."""
+        return [g.get_state() for g in self._generators]
+
+    def set_rng_state(self, state: list) -> None:
+        for g, st in zip(self._generators, state, strict=True):
+            g.set_state(st)
 
     def get_extra_state(self) -> dict:
-        return {"rng_state": self._generator.get_state(), "phase": self._phase}
+        return {"rng_state": self.get_rng_state(), "phase": self._phase}
 
     def set_extra_state(self, state: dict) -> None:
-        self._generator.set_state(state["rng_state"])
+        self.set_rng_state(state["rng_state"])
         self._phase = int(state["phase"])
         self._sync_spec_mask()  # buffers are loaded before the extra state
 
@@ -409,10 +422,16 @@ class IntersectionEnv(EnvBase):
         if tensordict is not None:
             r = tensordict.get("_reset", None)
             if r is not None:
+                # a masked reset is partial even if it covers every row: it keeps the decision phase (the
+                # 6/7-step schedule), so a row group of a population sees what its rows alone would
                 rm = r.reshape(nb, -1).any(1)
-                if bool(rm.all()):
-                    rm = None
-        U = torch.rand(nb, _N_UNIFORMS, generator=self._generator, device=self.device)
+        # each row group draws from its own generator, and only when one of its rows is reset (so a group
+        # draws exactly what an env of its rows alone would)
+        n = nb // len(self._generators)
+        U = torch.zeros(nb, _N_UNIFORMS, device=self.device)
+        for i, g in enumerate(self._generators):
+            if rm is None or bool(rm[i * n : (i + 1) * n].any()):
+                U[i * n : (i + 1) * n] = torch.rand(n, _N_UNIFORMS, generator=g, device=self.device)
         episode = self._sample_fn(
             U,
             bf["_c_scen_cum"],

@@ -3,6 +3,7 @@
 from rpf_torchrl.modules.actors import (
     FALLBACK_ACTION,
     ConfidenceGatedQValueModule,
+    GroupedRNG,
     ThompsonQValueModule,
     make_dqn_actor,
     make_gated_actor,
@@ -22,6 +23,7 @@ __all__ = [
     "EnsembleLinear",
     "EnsembleQNetwork",
     "EnsembleQNetworkMode",
+    "GroupedRNG",
     "SampleEnsembleMember",
     "ThompsonQValueModule",
     "make_dqn_actor",

@@ -31,6 +31,7 @@ __all__ = [
     "make_gated_actor",
     "make_dqn_actor",
     "EnsembleActor",
+    "GroupedRNG",
 ]
 
 # Same value as the env's constant (not imported on purpose: modules do not depend on envs/).
@@ -289,6 +290,62 @@ class ConfidenceGatedQValueModule(_KeyedModule):
         return f"cv_safe={self.cv_safe}, fallback_action={self.fallback_action}, eps={self.eps}"
 
 
+class GroupedRNG(TensorDictModuleBase):
+    """Runs a random ``module`` (e.g. TorchRL's :class:`~torchrl.modules.EGreedyModule`) on S contiguous
+    row groups of a batch, each group with its own torch RNG stream (population training: every agent
+    explores with its own seed, as it would alone).
+
+    Group ``g`` sees the global torch RNG in state ``seeds[g]``'s stream, continued from its previous
+    call; the caller's global RNG is left untouched. Reads and writes ``module``'s keys; the states are
+    saved in ``state_dict()`` (extra state).
+
+    >>> from tensordict import TensorDict
+    >>> from torchrl.modules import EGreedyModule
+    >>> eg = EGreedyModule(spec=Categorical(4), eps_init=1.0, eps_end=1.0)
+    >>> td = TensorDict(action=torch.zeros(6, dtype=torch.int64), batch_size=[6])
+    >>> both = GroupedRNG(eg, seeds=[0, 1])(td.clone())["action"]
+    >>> torch.equal(both[3:], GroupedRNG(eg, seeds=[1])(td[:3].clone())["action"])
+    True
+    """
+
+    def __init__(self, module, *, seeds: list[int]) -> None:
+        super().__init__()
+        seeds = list(seeds)
+        if not seeds or any(isinstance(s, bool) or not isinstance(s, int) for s in seeds):
+            raise ValueError(f"seeds must be a non-empty list of ints, got {seeds!r}")
+        self.module = module
+        self.in_keys = list(module.in_keys)
+        self.out_keys = list(module.out_keys)
+        self._states = [torch.Generator().manual_seed(s).get_state() for s in seeds]
+
+    @property
+    def num_groups(self) -> int:
+        return len(self._states)
+
+    def get_extra_state(self) -> dict:
+        return {"rng_states": [s.clone() for s in self._states]}
+
+    def set_extra_state(self, state: dict) -> None:
+        if len(state["rng_states"]) != len(self._states):
+            raise ValueError(f"{len(state['rng_states'])} RNG states for {len(self._states)} groups")
+        self._states = [s.clone() for s in state["rng_states"]]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        S, N = len(self._states), tensordict.shape[0]
+        if N % S:
+            raise ValueError(f"{S} row groups need a batch divisible by {S}, got {N} rows")
+        n = N // S
+        outs = []
+        with torch.random.fork_rng(devices=[]):
+            for g in range(S):
+                torch.set_rng_state(self._states[g])
+                outs.append(self.module(tensordict[g * n : (g + 1) * n]))
+                self._states[g] = torch.get_rng_state()
+        for key in self.out_keys:
+            tensordict.set(key, torch.cat([o.get(key) for o in outs]))
+        return tensordict
+
+
 def make_thompson_actor(
     net: EnsembleQNetwork,
     *,
@@ -373,6 +430,7 @@ def make_dqn_actor(
     action_value_key="action_value",
     action_mask_key="action_mask",
     action_key="action",
+    seeds: list[int] | None = None,
 ) -> EnsembleActor:
     """DQN-baseline training actor: mean-greedy (``cv_safe=inf``) then TorchRL's ε-greedy.
 
@@ -381,7 +439,9 @@ def make_dqn_actor(
     ``n`` env steps to anneal ε linearly from ``eps_init`` to ``eps_end`` over ``annealing_num_steps``
     (paper Table II: 1 → 0.05 over 1e6). Random actions are drawn uniformly among the *available*
     learned actions (spec ``Categorical(net.n_actions)`` with ``action_mask``); they never include the
-    fallback. Randomness uses the global torch RNG (seed with ``torch.manual_seed``). Under
+    fallback. Randomness uses the global torch RNG (seed with ``torch.manual_seed``), or, with
+    ``seeds`` (one per row group of a population, see :class:`GroupedRNG`), a private stream per group;
+    the :class:`~torchrl.modules.EGreedyModule` is then ``actor[-1].module``. Under
     ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the ε step is skipped (greedy test policy).
     ε is a buffer, so it is in ``actor.state_dict()``.
 
@@ -410,6 +470,8 @@ def make_dqn_actor(
         action_key=action_key,
         action_mask_key=action_mask_key,
     )
+    if seeds is not None:
+        egreedy = GroupedRNG(egreedy, seeds=seeds)
     return EnsembleActor(
         make_ensemble_value_module(
             net, member_aligned=False, observation_key=observation_key, action_value_key=action_value_key

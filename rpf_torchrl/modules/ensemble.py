@@ -31,6 +31,8 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
 __all__ = [
+    "INITS",
+    "slice_members",
     "EnsembleLinear",
     "EnsembleQNetwork",
     "EnsembleQNetworkMode",
@@ -39,6 +41,8 @@ __all__ = [
 
 # Same values as the env's constants (not imported on purpose: modules do not depend on envs/).
 N_ACTIONS = 6
+#: weight initialisations of :class:`EnsembleLinear` (see its docstring)
+INITS = ("torch", "xavier_normal")
 EGO_DIM = 3
 N_SLOTS = 4
 SLOT_DIM = 6
@@ -53,9 +57,10 @@ def _check_positive_int(name: str, value) -> int:
 class EnsembleLinear(nn.Module):
     """``K`` independent linear layers evaluated in one :func:`torch.baddbmm`.
 
-    ``weight`` is ``[K, in, out]`` and ``bias`` is ``[K, 1, out]``; member ``k`` is initialised like
-    :class:`torch.nn.Linear` (``U(-1/√in, 1/√in)`` for weight and bias), independently per member,
-    from the global torch RNG.
+    ``weight`` is ``[K, in, out]`` and ``bias`` is ``[K, 1, out]``; each member is initialised
+    independently from the global torch RNG, by ``init``: ``"torch"`` like :class:`torch.nn.Linear`
+    (``U(-1/√in, 1/√in)`` for weight and bias), ``"xavier_normal"`` with Glorot-normal weights
+    (std ``√(2/(in+out))``) and zero biases (Keras' defaults, as in the authors' public code).
 
     With ``frozen=True`` the weights are registered as *buffers* (not parameters): they are saved in
     ``state_dict`` and moved by ``.to()``, but never returned by ``parameters()`` and so never reach an
@@ -77,10 +82,13 @@ class EnsembleLinear(nn.Module):
         out_features: int,
         *,
         frozen: bool = False,
+        init: str = "torch",
         device=None,
         dtype=None,
     ) -> None:
         super().__init__()
+        if init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {init!r}")
         self.num_members = _check_positive_int("num_members", num_members)
         self.in_features = _check_positive_int("in_features", in_features)
         self.out_features = _check_positive_int("out_features", out_features)
@@ -88,10 +96,14 @@ class EnsembleLinear(nn.Module):
         factory = {"device": device, "dtype": dtype}
         weight = torch.empty(num_members, in_features, out_features, **factory)
         bias = torch.empty(num_members, 1, out_features, **factory)
-        bound = 1.0 / math.sqrt(in_features)
         with torch.no_grad():
-            weight.uniform_(-bound, bound)
-            bias.uniform_(-bound, bound)
+            if init == "torch":
+                bound = 1.0 / math.sqrt(in_features)
+                weight.uniform_(-bound, bound)
+                bias.uniform_(-bound, bound)
+            else:  # Glorot/Xavier normal weights, zero biases (Keras' defaults, the authors' code)
+                weight.normal_(0.0, math.sqrt(2.0 / (in_features + out_features)))
+                bias.zero_()
         if self.frozen:
             self.register_buffer("weight", weight)
             self.register_buffer("bias", bias)
@@ -152,6 +164,7 @@ class _EnsembleTrunk(nn.Module):
         joint_hidden: int,
         dueling: bool,
         frozen: bool,
+        init: str,
     ) -> None:
         super().__init__()
         K = num_members
@@ -163,13 +176,13 @@ class _EnsembleTrunk(nn.Module):
         slot_layers = []
         width = slot_dim
         for h in slot_hidden:
-            slot_layers.append(EnsembleLinear(K, width, h, frozen=frozen))
+            slot_layers.append(EnsembleLinear(K, width, h, frozen=frozen, init=init))
             width = h
         self.slot_layers = nn.ModuleList(slot_layers)
-        self.ego_layer = EnsembleLinear(K, ego_dim, ego_hidden, frozen=frozen)
-        self.joint_layer = EnsembleLinear(K, ego_hidden + n_slots * width, joint_hidden, frozen=frozen)
+        self.ego_layer = EnsembleLinear(K, ego_dim, ego_hidden, frozen=frozen, init=init)
+        self.joint_layer = EnsembleLinear(K, ego_hidden + n_slots * width, joint_hidden, frozen=frozen, init=init)
         # One head matmul: column 0 is V(s) (dueling), the remaining n_actions columns are A(s, ·).
-        self.head = EnsembleLinear(K, joint_hidden, n_actions + int(dueling), frozen=frozen)
+        self.head = EnsembleLinear(K, joint_hidden, n_actions + int(dueling), frozen=frozen, init=init)
 
     def layers(self) -> list[EnsembleLinear]:
         """The layers in evaluation order: slot layers, ego layer, joint layer, head."""
@@ -268,12 +281,19 @@ class EnsembleQNetwork(nn.Module):
         ego_hidden: width of the ego dense layer (16).
         joint_hidden: width of the joint dense layer (64).
         dueling: dueling head ``V + (A − mean_a A)`` (True).
+        init: ``"torch"`` (``nn.Linear``'s default) or ``"xavier_normal"`` (Glorot-normal weights, zero
+            biases, as the authors' code), for ``f`` and the prior alike (see :class:`EnsembleLinear`).
+        population_size: S independent agents of K members each in one network (population training;
+            default 1). Agent ``s`` owns members ``[s K, (s+1) K)``; build one from single-agent networks
+            with :meth:`stack`, take one out with :meth:`agent`.
 
     Forward:
         ``forward(observation, *, member_aligned=False)``
 
         * ``member_aligned=False`` (acting): ``observation [*B, 27]`` → ``q_BKA [*B, K, n_actions]``;
-        * ``member_aligned=True`` (training): ``observation [K, *M, 27]`` → ``q_KMA [K, *M, n_actions]``,
+          with a population the ``B`` rows are S contiguous groups, group ``s`` through agent ``s``'s
+          K members;
+        * ``member_aligned=True`` (training): ``observation [S K, *M, 27]`` → ``q_KMA [S K, *M, n_actions]``,
           row ``k`` through member ``k`` only (``ValueError`` if the leading dim is not ``K``).
 
     >>> net = EnsembleQNetwork(num_members=10)
@@ -300,15 +320,20 @@ class EnsembleQNetwork(nn.Module):
         ego_hidden: int = 16,
         joint_hidden: int = 64,
         dueling: bool = True,
+        init: str = "torch",
+        population_size: int = 1,
     ) -> None:
         super().__init__()
         _check_positive_int("num_members", num_members)
+        _check_positive_int("population_size", population_size)
         _check_positive_int("n_actions", n_actions)
         _check_positive_int("ego_dim", ego_dim)
         _check_positive_int("n_slots", n_slots)
         _check_positive_int("slot_dim", slot_dim)
         _check_positive_int("ego_hidden", ego_hidden)
         _check_positive_int("joint_hidden", joint_hidden)
+        if init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {init!r}")
         slot_hidden = tuple(slot_hidden)
         if len(slot_hidden) == 0:
             raise ValueError(f"slot_hidden must have at least one layer, got {slot_hidden!r}")
@@ -322,6 +347,8 @@ class EnsembleQNetwork(nn.Module):
             raise ValueError(f"prior_scale must be a finite float >= 0, got {prior_scale!r}")
 
         self.num_members = num_members
+        self.population_size = population_size
+        self.total_members = num_members * population_size
         self.prior_scale = prior_scale
         self.n_actions = n_actions
         self.ego_dim = ego_dim
@@ -329,8 +356,8 @@ class EnsembleQNetwork(nn.Module):
         self.slot_dim = slot_dim
         self.obs_dim = ego_dim + n_slots * slot_dim
         self.dueling = bool(dueling)
-        arch = dict(
-            num_members=num_members,
+        self.init = init
+        self._arch = dict(
             n_actions=n_actions,
             ego_dim=ego_dim,
             n_slots=n_slots,
@@ -339,9 +366,53 @@ class EnsembleQNetwork(nn.Module):
             ego_hidden=ego_hidden,
             joint_hidden=joint_hidden,
             dueling=self.dueling,
+            init=init,
         )
-        self.f = _EnsembleTrunk(**arch, frozen=False)
-        self.prior = _EnsembleTrunk(**arch, frozen=True) if prior_scale > 0.0 else None
+        trunk = dict(self._arch, num_members=self.total_members)
+        self.f = _EnsembleTrunk(**trunk, frozen=False)
+        self.prior = _EnsembleTrunk(**trunk, frozen=True) if prior_scale > 0.0 else None
+
+    # ------------------------------------------------------------------ populations
+    @classmethod
+    def stack(cls, nets: Sequence["EnsembleQNetwork"]) -> "EnsembleQNetwork":
+        """A population of ``S = len(nets)`` agents in one network: agent ``s``'s members are
+        ``nets[s]``'s (copied), at member indices ``[s K, (s+1) K)``.
+
+        >>> a, b = EnsembleQNetwork(num_members=2), EnsembleQNetwork(num_members=2)
+        >>> pop = EnsembleQNetwork.stack([a, b])
+        >>> pop.population_size, pop.total_members
+        (2, 4)
+        >>> x = torch.rand(3, 27)
+        >>> torch.equal(pop(torch.cat([x, x]))[3:], b(x))
+        True
+        """
+        nets = list(nets)
+        if not nets:
+            raise ValueError("stack needs at least one network")
+        first = nets[0]
+        for net in nets:
+            if net.population_size != 1 or net._arch != first._arch or net.num_members != first.num_members \
+                    or net.prior_scale != first.prior_scale:
+                raise ValueError("stack needs single-agent networks of one architecture, K and prior_scale")
+        with torch.random.fork_rng(devices=[]):  # the new net's own init is overwritten below
+            out = cls(num_members=first.num_members, prior_scale=first.prior_scale,
+                      population_size=len(nets), **first._arch)
+        out.load_state_dict({k: torch.cat([n.state_dict()[k] for n in nets]) for k in out.state_dict()})
+        return out
+
+    def agent(self, index: int) -> "EnsembleQNetwork":
+        """Agent ``index`` of the population as a single-agent network (a copy of its members).
+
+        >>> pop = EnsembleQNetwork(num_members=2, population_size=3)
+        >>> pop.agent(1).num_members, pop.agent(1).population_size
+        (2, 1)
+        """
+        if not 0 <= index < self.population_size:
+            raise IndexError(f"agent index {index} outside [0, {self.population_size})")
+        with torch.random.fork_rng(devices=[]):
+            out = type(self)(num_members=self.num_members, prior_scale=self.prior_scale, **self._arch)
+        out.load_state_dict(slice_members(self.state_dict(), index, self.num_members))
+        return out
 
     def trunk_weight_names(self) -> list[str]:
         """Names (relative to the net) of ``f``'s tensors in the order ``net.f.functional`` takes them
@@ -352,6 +423,37 @@ class EnsembleQNetwork(nn.Module):
         """
         return [f"f.{n}" for n in self.f.weight_names()]
 
+    def _grouped(self, observation: Tensor) -> Tensor:
+        """``[*B, O]`` → ``[S K, B/S, O]``: every agent's K members on its own contiguous group of rows."""
+        S, K, O = self.population_size, self.num_members, self.obs_dim
+        obs_NO = observation.reshape(-1, O)
+        N = obs_NO.shape[0]
+        if N % S:
+            raise ValueError(f"a population of {S} agents needs a batch divisible by {S}, got {N} rows")
+        return obs_NO.view(S, 1, N // S, O).expand(S, K, N // S, O).reshape(S * K, N // S, O)
+
+    def _ungrouped(self, x_KNA: Tensor, batch_B) -> Tensor:
+        S, K = self.population_size, self.num_members
+        x = x_KNA.view(S, K, -1, x_KNA.shape[-1]).transpose(1, 2)
+        return x.reshape(*batch_B, K, x_KNA.shape[-1])
+
+    def prior_values(self, observation: Tensor) -> Tensor:
+        """The frozen prior ``p(s; θ̂_k)`` (without β) of every member of each row's agent, acting layout:
+        ``[*B, O]`` → ``[*B, K, A]`` (a population's rows in contiguous groups, as in :meth:`forward`).
+        What the replay memory stores at insertion so that no update runs the prior network.
+        ``None`` without a prior.
+
+        >>> net = EnsembleQNetwork(num_members=3)
+        >>> net.prior_values(torch.zeros(4, 27)).shape
+        torch.Size([4, 3, 6])
+        """
+        if self.prior is None:
+            return None
+        if observation.shape[-1:] != (self.obs_dim,):
+            raise ValueError(f"observation must have last dim {self.obs_dim}, got {tuple(observation.shape)}")
+        with torch.no_grad():
+            return self._ungrouped(self.prior(self._grouped(observation)), observation.shape[:-1])
+
     def _q_KNA(self, obs_KNO: Tensor) -> Tensor:
         q_KNA = self.f(obs_KNO)
         if self.prior is not None:
@@ -361,7 +463,7 @@ class EnsembleQNetwork(nn.Module):
         return q_KNA
 
     def forward(self, observation: Tensor, *, member_aligned: bool = False) -> Tensor:
-        K, O = self.num_members, self.obs_dim
+        K, O = self.total_members, self.obs_dim
         if observation.shape[-1:] != (O,):
             raise ValueError(f"observation must have last dim {O}, got shape {tuple(observation.shape)}")
         if member_aligned:
@@ -373,13 +475,21 @@ class EnsembleQNetwork(nn.Module):
             batch_M = observation.shape[1:-1]
             q_KNA = self._q_KNA(observation.reshape(K, -1, O))
             return q_KNA.reshape(K, *batch_M, self.n_actions)
-        batch_B = observation.shape[:-1]
-        obs_NO = observation.reshape(-1, O)
-        q_KNA = self._q_KNA(obs_NO.unsqueeze(0).expand(K, *obs_NO.shape))
-        return q_KNA.transpose(0, 1).reshape(*batch_B, K, self.n_actions)
+        return self._ungrouped(self._q_KNA(self._grouped(observation)), observation.shape[:-1])
 
     def extra_repr(self) -> str:
-        return f"num_members={self.num_members}, prior_scale={self.prior_scale}, n_actions={self.n_actions}"
+        pop = f", population_size={self.population_size}" if self.population_size > 1 else ""
+        return f"num_members={self.num_members}, prior_scale={self.prior_scale}, n_actions={self.n_actions}{pop}"
+
+
+def slice_members(state: dict, index: int, num_members: int) -> dict:
+    """Agent ``index``'s part of a population's state dict: every tensor's members
+    ``[index K, (index+1) K)`` along dim 0 (network weights, their Adam moments); other entries as they are."""
+    lo = index * num_members
+    return {
+        k: v[lo : lo + num_members].clone() if isinstance(v, Tensor) and v.dim() > 0 else v
+        for k, v in state.items()
+    }
 
 
 class EnsembleQNetworkMode(nn.Module):

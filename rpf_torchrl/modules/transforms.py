@@ -31,15 +31,17 @@ class SampleEnsembleMember(Transform):
     full state spec.
 
     Randomness: a private CPU :class:`torch.Generator` (seeded by ``seed``; ``None`` draws a
-    non-deterministic seed). ``TransformedEnv.set_seed`` only seeds the base env in TorchRL, so seed the
+    non-deterministic seed). A list of S seeds (population training) gives S generators: the batch's
+    rows are S contiguous groups, group g drawing exactly what a transform seeded with ``seed[g]``
+    draws for a batch of ``B / S`` rows. ``TransformedEnv.set_seed`` only seeds the base env in TorchRL, so seed the
     transform with its ``seed`` argument or :meth:`set_seed`. The generator state is saved in
     ``state_dict()`` (as extra state) and restored by ``load_state_dict()``, so a resumed run draws the
     same sequence of ν. Each reset draws one value per batch row (also for rows not reset), so the
-    sequence does not depend on which rows are reset.
+    sequence does not depend on which rows are reset; with row groups, per group that has a row reset.
 
     Args (keyword-only):
         num_members: K (>= 1).
-        seed: seed of the private generator.
+        seed: seed of the private generator (int), or one seed per row group (list of int).
         ensemble_index_key: output key.
 
     >>> t = SampleEnsembleMember(num_members=10, seed=0)
@@ -52,43 +54,65 @@ class SampleEnsembleMember(Transform):
     True
     """
 
-    def __init__(self, *, num_members: int, seed: int | None = None, ensemble_index_key="ensemble_index"):
+    def __init__(self, *, num_members: int, seed: int | list[int] | None = None, ensemble_index_key="ensemble_index"):
         if isinstance(num_members, bool) or not isinstance(num_members, int) or num_members < 1:
             raise ValueError(f"num_members must be a positive int, got {num_members!r}")
         super().__init__(in_keys=[], out_keys=[ensemble_index_key])
         self.num_members = num_members
         self.ensemble_index_key = ensemble_index_key
-        self._generator = torch.Generator(device="cpu")
         self.set_seed(seed)
 
     # ---------------------------------------------------------------- randomness
-    def set_seed(self, seed: int | None) -> None:
-        """(Re)seed the private generator; ``None`` picks a non-deterministic seed."""
-        if seed is None:
-            self._generator.seed()
-        else:
-            self._generator.manual_seed(int(seed))
+    def set_seed(self, seed: int | list[int] | None) -> None:
+        """(Re)seed the private generator(s); ``None`` picks a non-deterministic seed."""
+        seeds = [seed] if seed is None or isinstance(seed, int) else list(seed)
+        if not seeds:
+            raise ValueError("seed: an empty list of group seeds")
+        self._generators = [torch.Generator(device="cpu") for _ in seeds]
+        for g, s in zip(self._generators, seeds):
+            g.seed() if s is None else g.manual_seed(int(s))
+
+    @property
+    def num_groups(self) -> int:
+        """Row groups with a generator each (``len(seed)`` for a list of seeds, else 1)."""
+        return len(self._generators)
 
     def get_extra_state(self):
-        return {"generator_state": self._generator.get_state()}
+        return {"generator_state": [g.get_state() for g in self._generators]}
 
     def set_extra_state(self, state) -> None:
-        self._generator.set_state(state["generator_state"])
+        for g, st in zip(self._generators, state["generator_state"], strict=True):
+            g.set_state(st)
 
-    def _sample(self, shape: torch.Size, device=None) -> torch.Tensor:
-        idx = torch.randint(0, self.num_members, tuple(shape), generator=self._generator, dtype=torch.int64)
+    def _sample(self, shape: torch.Size, device=None, reset_B: torch.Tensor | None = None) -> torch.Tensor:
+        """Draws for a batch of ``shape``; with several row groups, a group draws only if one of its rows
+        is in ``reset_B`` (``None``: all are), so each group's sequence is that of a transform of its rows
+        alone; the rows of a group that does not draw are 0 (the caller keeps their previous value)."""
+        shape = tuple(shape)
+        S = len(self._generators)
+        if S == 1:
+            idx = torch.randint(0, self.num_members, shape, generator=self._generators[0], dtype=torch.int64)
+            return idx if device is None else idx.to(device)
+        if len(shape) == 0 or shape[0] % S:
+            raise ValueError(f"{S} row groups need a batch whose first dim is divisible by {S}, got {shape}")
+        n = shape[0] // S
+        idx = torch.zeros(shape, dtype=torch.int64)
+        for i, g in enumerate(self._generators):
+            if reset_B is None or bool(reset_B[i * n : (i + 1) * n].any()):
+                idx[i * n : (i + 1) * n] = torch.randint(0, self.num_members, (n, *shape[1:]), generator=g,
+                                                         dtype=torch.int64)
         return idx if device is None else idx.to(device)
 
     # ---------------------------------------------------------------- env hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
         device = tensordict_reset.device
-        new_B = self._sample(batch, device)
         prev_B = tensordict.get(self.ensemble_index_key, None) if tensordict is not None else None
         reset = tensordict.get("_reset", None) if tensordict is not None else None
-        if prev_B is not None and reset is not None:
-            # done-shaped [*B, 1] (or [*B, ...]) -> [*B]
-            reset_B = reset.reshape(*batch, -1).any(-1)
+        # done-shaped [*B, 1] (or [*B, ...]) -> [*B]
+        reset_B = reset.reshape(*batch, -1).any(-1) if reset is not None else None
+        new_B = self._sample(batch, device, reset_B)
+        if prev_B is not None and reset_B is not None:
             new_B = torch.where(reset_B, new_B, prev_B.to(new_B.device).reshape(batch))
         tensordict_reset.set(self.ensemble_index_key, new_B)
         return tensordict_reset

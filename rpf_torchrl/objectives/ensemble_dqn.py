@@ -43,7 +43,7 @@ def _check_member_aligned_batch(tensordict: TensorDictBase) -> None:
 
 
 def _check_member_aligned_obs(net, *observations: torch.Tensor) -> None:
-    K, O = net.num_members, net.obs_dim
+    K, O = net.total_members, net.obs_dim
     for x in observations:
         if x.ndim != 3 or x.shape[0] != K or x.shape[-1] != O:
             raise ValueError(
@@ -73,17 +73,15 @@ class EnsembleDQNLoss(LossModule):
         use_action_mask (bool): restrict the argmax at ``s'`` to ``("next", action_mask)``
             (default True; the key must then be present). If a row has no available action the
             argmax runs over all actions (only expected at terminal ``s'``, which is not bootstrapped).
-        analytic_grad (bool): let :meth:`loss_and_grad` use the analytic gradients of
-            :mod:`rpf_torchrl.objectives._analytic` (one TorchScript call, the same numbers as autograd,
-            a ~1.3× faster update) when the value network is the standard ``EnsembleQNetwork``. ``False``: always
-            autograd. ``forward`` always builds an autograd graph.
 
     Keys read (defaults; remap with :meth:`set_keys`), input batch ``[K, M]``:
         * the value network's in-keys (``observation`` ``[K, M, 27]``) and the same under ``"next"``;
         * ``action`` ``[K, M]`` (or ``[K, M, 1]``) int64 in ``[0, A)``;
         * ``("next", "action_mask")`` ``[K, M, A]`` bool;
         * ``("next", "reward")`` ``[K, M, 1]``; ``("next", "done")``, ``("next", "terminated")``
-          ``[K, M, 1]`` bool (only ``terminated`` stops bootstrapping; ``truncated`` is ignored).
+          ``[K, M, 1]`` bool (only ``terminated`` stops bootstrapping; ``truncated`` is ignored);
+        * optional, ``prior_value`` and ``("next", "prior_value")`` ``[K, M, A]``: the frozen prior of
+          member k at s and s' (stored at insertion; then no prior network runs in the update).
 
     Keys written: none in the input. Output TensorDict (batch ``[]``):
         * ``loss`` ``[]`` — Σ_k mean_m Huber_δ; the only entry with a graph;
@@ -125,6 +123,9 @@ class EnsembleDQNLoss(LossModule):
             action_mask: available actions, read under ``"next"``. Default ``"action_mask"``.
             reward, done, terminated: read under ``"next"``. Defaults ``"reward"``, ``"done"``,
                 ``"terminated"``.
+            prior_value: the frozen prior ``p(s; θ̂_k)`` of the row's member, ``[K, M, A]``, read at the
+                root and under ``"next"`` if present (stored at insertion): the loss then runs no prior
+                network. Default ``"prior_value"``.
         """
 
         advantage: NestedKey = "advantage"
@@ -136,6 +137,7 @@ class EnsembleDQNLoss(LossModule):
         reward: NestedKey = "reward"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
+        prior_value: NestedKey = "prior_value"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -155,7 +157,6 @@ class EnsembleDQNLoss(LossModule):
         double_dqn: bool = True,
         delay_value: bool = True,
         use_action_mask: bool = True,
-        analytic_grad: bool = True,
     ) -> None:
         if not isinstance(value_network, TensorDictModule):
             from rpf_torchrl.modules.ensemble import EnsembleQNetwork, make_ensemble_value_module
@@ -177,9 +178,6 @@ class EnsembleDQNLoss(LossModule):
         self.double_dqn = bool(double_dqn)
         self.delay_value = bool(delay_value)
         self.use_action_mask = bool(use_action_mask)
-        if not isinstance(analytic_grad, bool):
-            raise ValueError(f"analytic_grad must be a bool, got {analytic_grad!r}")
-        self.analytic_grad = analytic_grad
         self.delta = delta
         self.gamma = gamma
         self._in_keys = None
@@ -267,7 +265,8 @@ class EnsembleDQNLoss(LossModule):
 
         * with gradient: the online ``f`` at ``s`` (``[K, M]``; the backward pass covers only these rows);
         * without: the online ``f`` at ``s'`` (Double DQN's argmax), the target ``f`` at ``s'`` and the
-          prior at ``[s', s]`` (``[K, 2M]``).
+          prior at ``[s', s]`` (``[K, 2M]``) — unless the batch carries ``prior_value`` at ``s`` and
+          ``s'`` (stored at insertion), which are then used instead and no prior network runs.
 
         The frozen prior is computed once per state and shared by the online and the target value at
         ``s'``: it is the same network in both (buffers, never trained; ``HardUpdate`` copies identical
@@ -296,104 +295,6 @@ class EnsembleDQNLoss(LossModule):
             q_mean=q_mean,
             target_mean=target_KM.mean(),
         )
-
-    def loss_and_grad(self, tensordict: TensorDictBase) -> TensorDict:
-        """The loss of :meth:`forward` (every entry detached), with ``d loss / dθ`` accumulated into the
-        ``.grad`` of every trainable weight — what ``loss(td)["loss"].backward()`` does.
-
-        With ``analytic_grad=True`` and the standard :class:`~rpf_torchrl.modules.EnsembleQNetwork`
-        value network (no hooks), the loss and the gradients come from one TorchScript call that writes
-        out the chain rule for this network (:func:`rpf_torchrl.objectives._analytic.loss_and_grads`);
-        otherwise from autograd. Both give the same numbers (to float rounding; the tests compare them).
-
-        >>> from rpf_torchrl.modules import EnsembleQNetwork
-        >>> K, M = 2, 3
-        >>> loss_fn = EnsembleDQNLoss(EnsembleQNetwork(num_members=K))
-        >>> data = TensorDict({
-        ...     "observation": torch.rand(K, M, 27), "action": torch.randint(6, (K, M)),
-        ...     ("next", "observation"): torch.rand(K, M, 27),
-        ...     ("next", "action_mask"): torch.ones(K, M, 6, dtype=torch.bool),
-        ...     ("next", "reward"): torch.ones(K, M, 1),
-        ...     ("next", "done"): torch.zeros(K, M, 1, dtype=torch.bool),
-        ...     ("next", "terminated"): torch.zeros(K, M, 1, dtype=torch.bool),
-        ... }, batch_size=[K, M])
-        >>> out = loss_fn.loss_and_grad(data)
-        >>> out["loss"].requires_grad, all(p.grad is not None for p in loss_fn.parameters())
-        (False, True)
-        """
-        _check_member_aligned_batch(tensordict)
-        gamma = self._analytic_gamma(tensordict) if self.analytic_grad else None
-        fast = self._fast_weights() if gamma is not None else None
-        if fast is None:
-            out = self(tensordict)
-            out["loss"].backward()
-            out["loss"] = out["loss"].detach()
-            return out
-        net, online, target, prior = fast
-        keys = self.tensor_keys
-        next_td = tensordict.get("next")
-        obs_key = self.value_network_in_keys[0]
-        obs_KMO, next_obs_KMO = tensordict.get(obs_key), next_td.get(obs_key)
-        _check_member_aligned_obs(net, obs_KMO, next_obs_KMO)
-        action = tensordict.get(keys.action)
-        if action.ndim == 3:
-            action = action.squeeze(-1)
-        reward = next_td.get(keys.reward)
-        terminated = next_td.get(keys.terminated, default=next_td.get(keys.done))
-        from rpf_torchrl.modules.ensemble import _dueling_matrix
-        from rpf_torchrl.objectives._analytic import scripted_loss_and_grads
-
-        dueling_C = _dueling_matrix(net.n_actions, obs_KMO.dtype, obs_KMO.device) if net.dueling else None
-        with torch.no_grad():
-            loss, loss_per_member, td_error, q_mean, target_mean, grads = scripted_loss_and_grads()(
-                online,
-                target if self.delay_value else [],
-                prior if prior is not None else [],
-                net.prior_scale,
-                obs_KMO,
-                next_obs_KMO,
-                action,
-                next_td.get(keys.action_mask) if self.use_action_mask else None,
-                reward.reshape(action.shape),
-                terminated.reshape(action.shape),
-                gamma,
-                self.delta,
-                dueling_C,
-                len(net.f.slot_layers),
-                net.ego_dim,
-                net.n_slots,
-                net.slot_dim,
-                self.double_dqn,
-                self.delay_value,
-            )
-            for p, g in zip(online, grads):
-                if not p.requires_grad:
-                    continue
-                if p.grad is None:
-                    p.grad = g
-                else:
-                    p.grad.add_(g)
-        return TensorDict(
-            loss=loss,
-            loss_per_member=loss_per_member,
-            td_error=td_error,
-            q_mean=q_mean,
-            target_mean=target_mean,
-        )
-
-    def _analytic_gamma(self, tensordict: TensorDictBase) -> float | None:
-        """γ of the TD(0) target if the analytic path computes what the value estimator would, else None."""
-        est = self._value_estimator
-        if type(est) is not TD0Estimator or est.average_rewards:
-            return None
-        if tensordict.get(est.tensor_keys.steps_to_next_obs, None) is not None:
-            return None
-        gamma = est.gamma
-        if isinstance(gamma, torch.Tensor):
-            if gamma.numel() != 1:
-                return None
-            gamma = gamma.item()
-        return float(gamma)
 
     def _gather_action(self, tensordict: TensorDictBase, q_KMA: torch.Tensor) -> torch.Tensor:
         action = tensordict.get(self.tensor_keys.action)
@@ -448,8 +349,11 @@ class EnsembleDQNLoss(LossModule):
             else:
                 f_next_target = f_next_online if self.double_dqn else trunk(online_f, next_obs_KMO)
             if prior is not None:
-                # the prior once for [s', s]; p(s') serves the online and the target value alike
-                p_next, p_KMA = trunk(prior, torch.cat([next_obs_KMO, obs_KMO], dim=1)).chunk(2, dim=1)
+                p_KMA = tensordict.get(self.tensor_keys.prior_value, None)
+                p_next = next_td.get(self.tensor_keys.prior_value, None)
+                if p_KMA is None or p_next is None:
+                    # the prior once for [s', s]; p(s') serves the online and the target value alike
+                    p_next, p_KMA = trunk(prior, torch.cat([next_obs_KMO, obs_KMO], dim=1)).chunk(2, dim=1)
                 q_next_target = f_next_target + beta * p_next
                 q_next_online = f_next_online + beta * p_next if self.double_dqn else None
             else:
@@ -544,7 +448,6 @@ def make_ensemble_dqn_loss(
     double_dqn: bool = True,
     delay_value: bool = True,
     use_action_mask: bool = True,
-    analytic_grad: bool = True,
 ) -> EnsembleDQNLoss:
     """Factory with the paper's defaults (Table II); see :class:`EnsembleDQNLoss`."""
     return EnsembleDQNLoss(
@@ -554,29 +457,19 @@ def make_ensemble_dqn_loss(
         double_dqn=double_dqn,
         delay_value=delay_value,
         use_action_mask=use_action_mask,
-        analytic_grad=analytic_grad,
     )
 
 
-def _fused_adam_supported() -> bool:
-    try:
-        p = nn.Parameter(torch.zeros(1))
-        p.grad = torch.zeros(1)
-        torch.optim.Adam([p], lr=1e-3, fused=True).step()
-        return True
-    except (RuntimeError, TypeError):
-        return False
-
-
-def make_optimizer(loss: LossModule, *, lr: float = 5e-4, fused: bool | None = None) -> torch.optim.Adam:
+def make_optimizer(loss: LossModule, *, lr: float = 5e-4) -> torch.optim.Adam:
     """Adam (Table II: η = 5e-4) over ``loss.parameters()`` — trainable weights only, never priors/targets.
 
-    ``fused=None`` uses the fused kernel when this torch build supports it on the parameters' device.
+    PyTorch's single-tensor Adam (``foreach=False, fused=False``): its elementwise kernels give every
+    coordinate the same result whatever the length of the tensor holding it, so an agent trained inside a
+    population (S·K members in one tensor) gets bit for bit the weights it gets alone. The fused kernel
+    does not (its vectorised body and scalar tail split a tensor by its length); it is faster (0.38 vs
+    0.84 ms per step at K=50 here, about 7% of a K=50 update), a price paid for exact populations.
     """
-    params = list(loss.parameters())
-    if fused is None:
-        fused = _fused_adam_supported()
-    return torch.optim.Adam(params, lr=lr, fused=bool(fused))
+    return torch.optim.Adam(list(loss.parameters()), lr=lr, foreach=False, fused=False)
 
 
 def make_loss_and_updater(
@@ -588,7 +481,6 @@ def make_loss_and_updater(
     target_update_interval: int = 20_000,
     lr: float = 5e-4,
     use_action_mask: bool = True,
-    analytic_grad: bool = True,
 ) -> tuple[EnsembleDQNLoss, HardUpdate, torch.optim.Adam]:
     """Loss, target updater and optimiser with the paper's defaults (Table II).
 
@@ -606,7 +498,6 @@ def make_loss_and_updater(
         delta=delta,
         double_dqn=double_dqn,
         use_action_mask=use_action_mask,
-        analytic_grad=analytic_grad,
     )
     updater = HardUpdate(loss, value_network_update_interval=target_update_interval - 1)
     return loss, updater, make_optimizer(loss, lr=lr)
@@ -614,15 +505,12 @@ def make_loss_and_updater(
 
 def update_step(buffer, loss: LossModule, optim: torch.optim.Optimizer, updater: HardUpdate) -> TensorDictBase:
     """One gradient update of every member (Algorithm 1's inner loop, batched over K): sample a
-    member-aligned batch from ``buffer``, compute ``loss``, backward, ``optim.step()``, ``updater.step()``.
-    Returns the loss TensorDict."""
-    batch = buffer.sample()
+    member-aligned batch from ``buffer`` (an object with ``sample()``, or a ready batch), compute
+    ``loss``, backward, ``optim.step()``, ``updater.step()``. Returns the loss TensorDict."""
+    batch = buffer if isinstance(buffer, TensorDictBase) else buffer.sample()
     optim.zero_grad(set_to_none=True)
-    if isinstance(loss, EnsembleDQNLoss):
-        loss_td = loss.loss_and_grad(batch)
-    else:
-        loss_td = loss(batch)
-        loss_td["loss"].backward()
+    loss_td = loss(batch)
+    loss_td["loss"].backward()
     optim.step()
     updater.step()
     return loss_td

@@ -288,12 +288,32 @@ def test_accepts_a_member_aligned_tensordict_module_and_gamma_override():
     assert b.gamma == 0.5
 
 
-def test_make_optimizer_uses_fused_adam_when_available():
+def test_make_optimizer_is_single_tensor_adam():
     net = EnsembleQNetwork(num_members=2)
     optim = make_optimizer(EnsembleDQNLoss(net), lr=1e-3)
     assert isinstance(optim, torch.optim.Adam)
     assert optim.param_groups[0]["lr"] == 1e-3
-    assert optim.defaults["fused"] in (True, False)
+    assert optim.defaults["fused"] is False and optim.defaults["foreach"] is False
+
+
+def test_adam_step_of_an_agent_inside_a_population_is_bitwise_its_step_alone():
+    # S*K members in one tensor: every coordinate must get what it gets in a K-member tensor (the fused
+    # kernel's vectorised body / scalar tail split by length breaks this; see make_optimizer)
+    K, S = 10, 3
+    g = torch.Generator().manual_seed(0)
+    shapes = [(1, 7), (64, 7)]  # per member: the head's bias and weight (fused Adam differs on the bias)
+    pop = [torch.nn.Parameter(0.1 * torch.randn(S * K, *sh, generator=g)) for sh in shapes]
+    one = [torch.nn.Parameter(p.detach()[K : 2 * K].clone()) for p in pop]
+    op = make_optimizer(torch.nn.ParameterList(pop), lr=5e-4)
+    os_ = make_optimizer(torch.nn.ParameterList(one), lr=5e-4)
+    for _ in range(300):
+        for p, q in zip(pop, one):
+            p.grad = 1e-3 * torch.randn(p.shape, generator=g)
+            q.grad = p.grad[K : 2 * K].clone()
+        op.step()
+        os_.step()
+    for p, q in zip(pop, one):
+        assert torch.equal(p.detach()[K : 2 * K], q.detach())
 
 
 def test_loss_state_dict_round_trip_into_a_fresh_loss():
