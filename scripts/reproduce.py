@@ -4,8 +4,11 @@
     python scripts/reproduce.py evaluate --sweep-dir outputs/paper_runs [--min-step N]
     python scripts/reproduce.py summarize --sweep-dir outputs/paper_runs --out outputs/paper [--min-step N]
 
-`train` runs `scripts/train.py -m experiment=paper seed=0,1,2,3,4 agent=rpf,dqn` with the joblib
-launcher; running it again resumes every unfinished run from its checkpoint.
+`train` runs `scripts/train.py -m experiment=paper training.seeds=[0,1,2,3,4] agent=rpf,dqn` with the
+joblib launcher: one population of the 5 seeds per agent, the two side by side (`--separate`: one job
+per seed and agent instead); running it again resumes every unfinished run from its checkpoint. Each
+seed's run folder is `<sweep-dir>/<agent>_seeds0-1-2-3-4/<agent>_seed<s>/` (`--separate`:
+`<sweep-dir>/<agent>_seed<s>/`); `evaluate` and `summarize` find them at any depth.
 """
 
 import argparse
@@ -27,6 +30,8 @@ def main(argv=None):
     p.add_argument("--seeds", default="0,1,2,3,4", help="train: comma-separated seeds")
     p.add_argument("--agents", default="rpf,dqn", help="train: comma-separated agents")
     p.add_argument("--jobs", type=int, default=2, help="train: parallel jobs (joblib launcher)")
+    p.add_argument("--separate", action="store_true",
+                   help="train: one job per seed and agent instead of one population of all seeds per agent")
     p.add_argument("--episodes", type=int, default=None, help="evaluate: test episodes (default: 100)")
     p.add_argument("--force", action="store_true", help="evaluate: redo runs already evaluated at their step")
     p.add_argument("--min-step", type=int, default=None,
@@ -34,8 +39,9 @@ def main(argv=None):
     p.add_argument("overrides", nargs="*", help="train: extra Hydra overrides, e.g. training.num_envs=4")
     a = p.parse_intermixed_args(argv)
     if a.stage == "train":
+        seeds = f"seed={a.seeds}" if a.separate else f"training.seeds=[{a.seeds}]"
         cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "-m", "experiment=paper",
-               f"seed={a.seeds}", f"agent={a.agents}", "hydra/launcher=joblib", f"hydra.launcher.n_jobs={a.jobs}",
+               seeds, f"agent={a.agents}", "hydra/launcher=joblib", f"hydra.launcher.n_jobs={a.jobs}",
                f"hydra.sweep.dir={a.sweep_dir}", "logger.progress_bar=false"]
         if a.steps is not None:
             cmd.append(f"training.total_steps={a.steps}")

@@ -81,6 +81,17 @@ def test_sequential_multirun_of_both_agents(tmp_path):
         assert (tmp_path / f"{agent}_seed1" / "metrics.csv").exists()
 
 
+def test_multirun_of_populations_over_agents(tmp_path):
+    # -m over another key with a population per job: each job's folder holds one run folder per seed
+    _run(["scripts/train.py", "-m", *TINY, "training.seeds=[1,2]", "agent=rpf,dqn", f"hydra.sweep.dir={tmp_path}"])
+    for agent in ("rpf", "dqn"):
+        for seed in (1, 2):
+            assert (tmp_path / f"{agent}_seeds1-2" / f"{agent}_seed{seed}" / "metrics.csv").exists()
+    from rpf_torchrl.reproduce import find_runs
+
+    assert {a: sorted(s) for a, s in find_runs(tmp_path).items()} == {"rpf": [1, 2], "dqn": [1, 2]}
+
+
 def test_plot_script_on_a_tiny_run(trained_run, tmp_path):
     proc = _run(["scripts/plot.py", str(trained_run.parent), "--out", str(tmp_path)])
     assert (tmp_path / "fig5_return_success.png").stat().st_size > 1000
