@@ -41,7 +41,7 @@ without jerk limit).
 
 from __future__ import annotations
 
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -109,6 +109,7 @@ def decision_step(
     ego_scale: Tensor,
     slot_scale: Tensor,
     n_sub: int,
+    n_sub_B: Optional[Tensor],
     max_steps: int,
     dt: float,
     ring: float,
@@ -203,14 +204,22 @@ def decision_step(
     pe = Pn[:, :, :1]
     coll_BS = (((pe + xl.unsqueeze(1)).abs() < r_coll) & (Pn[:, :, 1:].abs() < r_coll)).any(2)
     ev = coll_BS | (Pn[:, :, 0] <= goal_pos)
+    if n_sub_B is not None:  # rows with fewer steps (seed groups at different phases) ignore the extra ones
+        valid = torch.arange(n_sub, device=pos.device).unsqueeze(0) < n_sub_B.unsqueeze(1)
+        ev = ev & valid
+        before = (ev.cumsum(1) == 0) & valid
+    else:
+        before = ev.cumsum(1) == 0
     cum = ev.cumsum(1)
-    before = cum == 0
     jerk_pen = (torch.stack(da_l, 1)[:, :, 0].square() * before).sum(1, keepdim=True) * pen_coef
     coll = (coll_BS & ev & (cum == 1)).any(1, keepdim=True) & live
     ended = ev.any(1, keepdim=True) & live
     goal = ended & ~coll
     # index (in the history) of the state to keep: the terminal step, the last step, or 0 if done
-    k = ((before.sum(1, keepdim=True) + 1).clamp_max(n_sub)) * live
+    if n_sub_B is None:
+        k = ((before.sum(1, keepdim=True) + 1).clamp_max(n_sub)) * live
+    else:
+        k = torch.minimum(before.sum(1, keepdim=True) + 1, n_sub_B.unsqueeze(1)) * live
     H = torch.cat([P, torch.stack(vel_l, 1), torch.stack(acc_l, 1)], 2)
     Hk = H.gather(1, k.unsqueeze(2).expand(B, 1, 3 * V)).squeeze(1)
     pos_f, vel_f, acc_f = Hk.split(V, 1)
@@ -220,7 +229,11 @@ def decision_step(
     # stopping vehicles count the time they stand at their stop line (once per decision)
     gsf = pos_f - sp0
     standing = (gsf > 0) & (gsf < near_stop) & (vel_f < 0.05)
-    wait_f = torch.where(standing, wait + wait_dt * (float(n_sub) * dt), wait)
+    if n_sub_B is None:
+        wait_f = torch.where(standing, wait + wait_dt * (float(n_sub) * dt), wait)
+    else:  # the same float32 value per row as float(n_sub) * dt
+        t_dec = (n_sub_B.to(torch.float64) * dt).to(pos.dtype).unsqueeze(1)
+        wait_f = torch.where(standing, wait + wait_dt * t_dec, wait)
     # re-entry at the start of the road (constant flow)
     wrapped = pos_f < col_wrap
     pos_f = torch.where(wrapped, pos_f + ring, pos_f)

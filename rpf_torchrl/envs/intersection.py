@@ -6,6 +6,7 @@ import dataclasses
 import math
 from typing import Any, Mapping, Optional, Sequence
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
@@ -34,6 +35,62 @@ ACTION_NAMES = ("take way", "give way", "follow car 1", "follow car 2", "follow 
 OBS_FEATURES = ("p_goal_e", "v_e", "a_e") + tuple(
     f"{name}_{j}" for j in range(1, MAX_VEHICLES + 1) for name in ("ps_e", "pc_e", "ps_o", "pc_o", "v_o", "a_o")
 )
+
+
+
+class ActionSpec(Categorical):
+    """``Categorical(7)`` of :class:`IntersectionEnv`; no mask is stored in it, and equality ignores one.
+
+    The legal actions are state: they live in the tensordict's ``"action_mask"`` (and
+    :meth:`IntersectionEnv.rand_action` samples from it). A transform such as TorchRL's
+    ``ActionMask`` may still write a mask into a *copy* of this spec; comparing specs ignores that
+    mask, so that ``TransformedEnv.rand_action`` keeps delegating to the env's mask-aware one.
+    """
+
+    def __eq__(self, other):
+        if not isinstance(other, Categorical):
+            return False
+        return (
+            self.shape == other.shape
+            and self.space == other.space
+            and self.device == other.device
+            and self.dtype == other.dtype
+        )
+
+    __hash__ = Categorical.__hash__
+
+
+def _check_batch_size(batch_size) -> torch.Size:
+    if batch_size is None:
+        return torch.Size([])
+    if isinstance(batch_size, (int, np.integer)) or not isinstance(batch_size, (Sequence, torch.Size)):
+        raise TypeError(
+            f"batch_size={batch_size!r} must be a sequence of ints such as [{batch_size}] or [] "
+            f"(got {type(batch_size).__name__})"
+        )
+    if any(not isinstance(b, (int, np.integer)) or isinstance(b, bool) for b in batch_size):
+        raise TypeError(f"batch_size={list(batch_size)!r} must contain ints")
+    if any(b < 1 for b in batch_size):
+        raise ValueError(f"batch_size={list(batch_size)} must have positive entries")
+    return torch.Size([int(b) for b in batch_size])
+
+
+def _check_seed(seed, batch_size: torch.Size):
+    if seed is None or isinstance(seed, (int, np.integer)):
+        return None if seed is None else int(seed)
+    if isinstance(seed, bool) or not isinstance(seed, Sequence) or len(seed) == 0:
+        raise TypeError(f"seed={seed!r} must be None, an int or a non-empty list of ints (one per seed group)")
+    if any(isinstance(s, bool) or not isinstance(s, (int, np.integer)) for s in seed):
+        raise TypeError(f"seed={list(seed)!r} must contain ints")
+    S = len(seed)
+    nb = int(math.prod(batch_size)) if len(batch_size) else 1
+    if S > 1 and (len(batch_size) != 1 or nb % S != 0):
+        raise ValueError(
+            f"seed has {S} entries (seed groups) but batch_size={list(batch_size)}: a population env needs "
+            f"a 1-D batch_size [S*n] divisible by S"
+        )
+    return [int(s) for s in seed]
+
 
 _N_UNIFORMS = 19
 _V = 1 + MAX_VEHICLES
@@ -85,7 +142,11 @@ class IntersectionEnv(EnvBase):
 
     Keyword Args:
         batch_size (sequence of int, optional): batch of environments, ``[]`` (default) or e.g. ``[64]``.
-        seed (int, optional): seed of the env's own ``torch.Generator``.
+        seed (int or list of int, optional): seed of the env's own ``torch.Generator``. A list
+            ``[s_0, ..., s_{S-1}]`` makes a *population* env: ``batch_size=[S*n]`` is split into S
+            contiguous groups of n rows, each with its own generator and decision phase, so that
+            group g's episodes are bit-identical to ``IntersectionEnv(batch_size=[n], seed=s_g)``'s
+            under the same per-row actions and reset masks. An int keeps a single generator.
         device (torch.device, optional): device of all tensors (default CPU).
         **overrides: fields of :class:`IntersectionConfig`, e.g. ``ood_speed=15.0``.
 
@@ -97,7 +158,9 @@ class IntersectionEnv(EnvBase):
       generated vehicle; it keeps its slot for the whole episode (also after re-entering).
       ``p^s`` = front bumper → near edge of the other road's lane (the start of the intersection),
       ``p^c`` = centre → crossing point of the two lanes' centre lines.
-    * ``"action_mask"`` ``[*B, 6]`` bool: legal learned actions (follow car j is False when slot j is empty).
+    * ``"action_mask"`` ``[*B, 7]`` bool: legal actions, the same width and meaning as the action spec
+      (follow car j is False when slot j is empty; column 6, the fallback a_safe, is always True).
+      Learners with 6 outputs read its first 6 columns.
     * ``"collision"``, ``"goal_reached"`` ``[*B, 1]`` bool: the episode's outcome so far.
     * ``("next", "reward")`` ``[*B, 1]`` float32: +1 at the goal, −1 at a collision, minus
       ``(j/j_max)² Δτ/τ_max`` summed over the decision's non-terminating simulation steps.
@@ -106,9 +169,15 @@ class IntersectionEnv(EnvBase):
 
     Keys read: ``"action"`` ``[*B]`` int64 in 0..6 by ``step`` (0 take way, 1 give way,
     2..5 follow car 1..4, 6 = :data:`FALLBACK_ACTION` a_safe); ``"_reset"`` ``[*B, 1]`` bool by
-    ``reset`` (partial reset). An out-of-range action or a masked one raises ``ValueError``.
-    The action spec is ``Categorical(7)`` whose mask is the current legal learned actions
-    (fallback excluded), so ``rand_action`` samples legal learned actions only.
+    ``reset`` (partial reset). An out-of-range action or a masked one raises ``ValueError``;
+    stepping before the first reset raises ``RuntimeError``, a tensordict without ``"action"``
+    ``KeyError``, a non-bool ``"_reset"`` ``ValueError``.
+    The action spec is :class:`ActionSpec` ``Categorical(7)`` without a mask: the tensordict's
+    ``"action_mask"`` is the one truth, and :meth:`rand_action` samples from it (TorchRL's
+    convention for state-dependent masks), so random rollouts of ``TransformedEnv`` copies,
+    collectors with ``init_random_frames`` and ``check_env_specs`` take legal actions. Batched
+    parents (``SerialEnv``/``ParallelEnv``) sample from their own spec: append TorchRL's
+    ``ActionMask()`` transform to them for random actions (or use a mask-aware policy).
 
     Checkpointing: ``state_dict()`` holds all dynamic state as buffers plus the generator state
     and decision phase (``_extra_state``); ``load_state_dict`` resumes the identical trajectory.
@@ -117,7 +186,7 @@ class IntersectionEnv(EnvBase):
         >>> env = IntersectionEnv(batch_size=[2], seed=0)
         >>> td = env.reset()
         >>> td["observation"].shape, td["action_mask"].shape
-        (torch.Size([2, 27]), torch.Size([2, 6]))
+        (torch.Size([2, 27]), torch.Size([2, 7]))
         >>> td["action"] = torch.tensor([0, 1])
         >>> out = env.step(td)
         >>> out["next", "reward"].shape, out["next", "done"].shape
@@ -138,15 +207,19 @@ class IntersectionEnv(EnvBase):
         **overrides: Any,
     ) -> None:
         cfg = _make_config(config, overrides)
-        batch_size = torch.Size([] if batch_size is None else batch_size)
-        if any(b < 1 for b in batch_size):
-            raise ValueError(f"batch_size={list(batch_size)} must have positive entries")
+        batch_size = _check_batch_size(batch_size)
+        seeds = _check_seed(seed, batch_size)
         device = torch.device("cpu") if device is None else torch.device(device)
         super().__init__(device=device, batch_size=batch_size)
         self.config = cfg
         self._nb = int(math.prod(batch_size)) if len(batch_size) else 1
-        self._generator = torch.Generator(device=device)
-        self._phase = 0
+        # population seeding: S groups of n contiguous rows, each with its own generator and phase
+        self._n_groups = 1 if seeds is None or isinstance(seeds, int) else len(seeds)
+        self._group_rows = self._nb // self._n_groups
+        self._generators = [torch.Generator(device=device) for _ in range(self._n_groups)]
+        self._generator = self._generators[0]
+        self._phases = [0] * self._n_groups
+        self._started = False
         self._schedule = [int(s) for s in cfg.substep_schedule]
         self._make_constants()
         self._make_state()
@@ -155,7 +228,12 @@ class IntersectionEnv(EnvBase):
         self._step_fn = _backend_fn("decision_step", cfg.backend)
         self._obs_fn = _backend_fn("build_observation", "eager" if cfg.backend == "eager" else "jit")
         self._sample_fn = _backend_fn("sample_episodes", "eager" if cfg.backend == "eager" else "jit")
-        self._set_seed(seed)
+        self._set_seed(seeds)
+
+    @property
+    def _phase(self) -> int:
+        """Decision phase (index into the substep schedule) of group 0; all groups' are in ``_phases``."""
+        return self._phases[0]
 
     # ------------------------------------------------------------------ setup
     def _make_constants(self) -> None:
@@ -305,15 +383,14 @@ class IntersectionEnv(EnvBase):
         bs, dev = self.batch_size, self.device
         self.observation_spec = Composite(
             observation=Bounded(low=-1.0, high=1.0, shape=(*bs, OBS_DIM), dtype=torch.float32, device=dev),
-            action_mask=Binary(n=N_ACTIONS, shape=(*bs, N_ACTIONS), dtype=torch.bool, device=dev),
+            action_mask=Binary(n=N_ACTIONS + 1, shape=(*bs, N_ACTIONS + 1), dtype=torch.bool, device=dev),
             collision=Binary(n=1, shape=(*bs, 1), dtype=torch.bool, device=dev),
             goal_reached=Binary(n=1, shape=(*bs, 1), dtype=torch.bool, device=dev),
             shape=bs,
             device=dev,
         )
-        mask = torch.ones(*bs, N_ACTIONS + 1, dtype=torch.bool, device=dev)
-        mask[..., FALLBACK_ACTION] = False
-        self.action_spec = Categorical(N_ACTIONS + 1, shape=bs, dtype=torch.int64, device=dev, mask=mask)
+        # no mask inside the spec: the tensordict's "action_mask" is the one truth (see rand_action)
+        self.action_spec = ActionSpec(N_ACTIONS + 1, shape=bs, dtype=torch.int64, device=dev)
         self.reward_spec = Unbounded(shape=(*bs, 1), dtype=torch.float32, device=dev)
         self.done_spec = Composite(
             done=Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=dev),
@@ -324,30 +401,93 @@ class IntersectionEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ seeding / checkpointing
-    def _set_seed(self, seed: Optional[int]) -> None:
+    def _set_seed(self, seed: Optional[int | Sequence[int]]) -> None:
+        """Seed the generator(s): an int seeds group g with ``seed + g`` (one group: ``seed``), a list one seed per group."""
         if seed is None:
             seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self._generator.manual_seed(int(seed) % (2**63))
+        if isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + g for g in range(self._n_groups)]
+        else:
+            seeds = [int(s) for s in seed]
+            if len(seeds) != self._n_groups:
+                raise ValueError(f"seed={list(seed)} has {len(seeds)} entries; this env has {self._n_groups} seed groups")
+        for gen, s in zip(self._generators, seeds):
+            gen.manual_seed(s % (2**63))
 
     def get_rng_state(self) -> torch.Tensor:
-        """State of the env's generator (also part of ``state_dict()``)."""
-        return self._generator.get_state()
+        """State of the env's generator (one group; else the groups' states stacked ``[S, ...]``); also in ``state_dict()``."""
+        if self._n_groups == 1:
+            return self._generator.get_state()
+        return torch.stack([g.get_state() for g in self._generators])
 
     def set_rng_state(self, state: torch.Tensor) -> None:
-        self._generator.set_state(state)
+        states = [state] if self._n_groups == 1 else list(state.unbind(0))
+        for gen, st in zip(self._generators, states):
+            gen.set_state(st)
 
     def get_extra_state(self) -> dict:
-        return {"rng_state": self._generator.get_state(), "phase": self._phase}
+        return {
+            "rng_state": self._generator.get_state(),
+            "rng_states": [g.get_state() for g in self._generators],
+            "phase": self._phases[0],
+            "phases": list(self._phases),
+            "started": self._started,
+        }
 
     def set_extra_state(self, state: dict) -> None:
-        self._generator.set_state(state["rng_state"])
-        self._phase = int(state["phase"])
-        self._sync_spec_mask()  # buffers are loaded before the extra state
+        states = state.get("rng_states", [state["rng_state"]])
+        phases = state.get("phases", [state["phase"]])
+        if len(states) != self._n_groups:
+            raise ValueError(
+                f"the state holds {len(states)} seed group(s); this env has {self._n_groups}"
+            )
+        for gen, st in zip(self._generators, states):
+            gen.set_state(st)
+        self._phases = [int(p) for p in phases]
+        self._started = bool(state.get("started", True))
 
-    def _sync_spec_mask(self) -> None:
-        spec_mask = self._buffers["legal_BA"].clone()
-        spec_mask[:, FALLBACK_ACTION] = False
-        self.action_spec.update_mask(spec_mask.reshape(*self.batch_size, N_ACTIONS + 1))
+    def rand_action(self, tensordict: Optional[TensorDictBase] = None) -> TensorDictBase:
+        """A uniformly random *legal* action per row, drawn from ``tensordict["action_mask"]``.
+
+        TorchRL's convention for envs with a state-dependent mask (as its ``TicTacToeEnv``): the mask
+        is read from the tensordict (else the env's current mask), never from a spec updated in place,
+        so ``TransformedEnv`` copies, collectors (``init_random_frames``) and ``check_env_specs`` all
+        sample legal actions. The fallback (column 6, always legal) is among them. Uses the global
+        torch RNG (like ``TensorSpec.rand``), not the env's generator(s).
+        """
+        mask = None if tensordict is None else tensordict.get("action_mask", None)
+        if mask is None:
+            mask = self.legal_BA
+        m = mask.reshape(-1, N_ACTIONS + 1)
+        if m.shape[0] != self._nb:
+            raise ValueError(f"action_mask has shape {list(mask.shape)}, expected {[*self.batch_size, N_ACTIONS + 1]}")
+        a = torch.multinomial(m.to(torch.float32), 1).reshape(self.batch_size)
+        if tensordict is None:
+            return TensorDict({"action": a}, batch_size=self.batch_size, device=self.device)
+        tensordict.set("action", a)
+        return tensordict
+
+    def _reset_proc_data(self, tensordict, tensordict_reset):
+        # TorchRL merges a partial reset's output into the input tensordict and zero-pads the keys the
+        # input lacks (a batched parent env passes only "_reset"): the rows not reset would get an
+        # all-False action_mask and a zero observation. Our _reset output holds every row's current
+        # data, so those keys are taken from it first.
+        if tensordict is not None and "_reset" in tensordict.keys():
+            missing = [k for k in self.observation_spec.keys() if k not in tensordict.keys()]
+            if missing:
+                tensordict.update(tensordict_reset.select(*missing))
+        return super()._reset_proc_data(tensordict, tensordict_reset)
+
+    def rand_action(self, tensordict: Optional[TensorDictBase] = None):
+        mask = None if tensordict is None else tensordict.get("action_mask", None)
+        if mask is None:
+            mask = self.legal_BA
+        m = mask.reshape(-1, N_ACTIONS + 1).to(torch.float32)
+        a = torch.multinomial(m, 1).reshape(self.batch_size)
+        if tensordict is None:
+            return TensorDict({"action": a}, batch_size=self.batch_size, device=self.device)
+        tensordict.set("action", a)
+        return tensordict
 
     # ------------------------------------------------------------------ public helpers
     @property
@@ -365,9 +505,14 @@ class IntersectionEnv(EnvBase):
         """``[*B, 7]`` bool: legal actions including the (always legal) fallback."""
         return self.legal_BA.reshape(*self.batch_size, N_ACTIONS + 1)
 
+    @property
+    def seed_groups(self) -> int:
+        """Number S of seed groups (``seed=[s_0, ..., s_{S-1}]``; 1 for an int seed)."""
+        return self._n_groups
+
     def n_substeps(self) -> int:
-        """Simulation steps the next decision will take (6 or 7 by default)."""
-        return self._schedule[self._phase % len(self._schedule)]
+        """Simulation steps the next decision will take (6 or 7 by default; group 0's)."""
+        return self._schedule[self._phases[0] % len(self._schedule)]
 
     # ------------------------------------------------------------------ core
     def _observation(self) -> torch.Tensor:
@@ -388,7 +533,7 @@ class IntersectionEnv(EnvBase):
         bf = self._buffers
         out = {
             "observation": obs,
-            "action_mask": bf["legal_BA"][:, :N_ACTIONS].clone(),
+            "action_mask": bf["legal_BA"].clone(),
             "collision": bf["collision_B1"],
             "goal_reached": bf["goal_B1"],
             "terminated": bf["terminated_B1"],
@@ -409,10 +554,24 @@ class IntersectionEnv(EnvBase):
         if tensordict is not None:
             r = tensordict.get("_reset", None)
             if r is not None:
+                if r.dtype != torch.bool:
+                    raise ValueError(f"_reset must be a bool tensor, got dtype={r.dtype} (shape {list(r.shape)})")
+                if r.numel() % nb != 0 or r.numel() == 0:
+                    raise ValueError(f"_reset has shape {list(r.shape)}, expected {[*self.batch_size, 1]}")
                 rm = r.reshape(nb, -1).any(1)
-                if bool(rm.all()):
-                    rm = None
-        U = torch.rand(nb, _N_UNIFORMS, generator=self._generator, device=self.device)
+        if not self._started:
+            rm = None
+        if rm is None:
+            rm_groups = [True] * self._n_groups
+        else:
+            rm_groups = [bool(x) for x in rm.reshape(self._n_groups, -1).all(1)]
+        if all(rm_groups):
+            rm = None
+        n = self._group_rows
+        if self._n_groups == 1:
+            U = torch.rand(nb, _N_UNIFORMS, generator=self._generator, device=self.device)
+        else:
+            U = torch.cat([torch.rand(n, _N_UNIFORMS, generator=g, device=self.device) for g in self._generators])
         episode = self._sample_fn(
             U,
             bf["_c_scen_cum"],
@@ -426,20 +585,29 @@ class IntersectionEnv(EnvBase):
         for k in ("acc_BV", "wait_BV", "sim_steps_B", "decisions_B", "reward_B1", "collision_B1", "goal_B1",
                   "terminated_B1", "truncated_B1", "done_B1"):
             new[k] = torch.zeros_like(bf[k])
+        for g, full in enumerate(rm_groups):
+            if full:  # a group reset whole starts its schedule again (as its own env would)
+                self._phases[g] = 0
+        self._started = True
         if rm is None:
-            self._phase = 0
             bf.update(new)
         else:
             for k, v in new.items():
                 old = bf[k]
                 bf[k] = torch.where(rm.reshape(nb, *([1] * (old.dim() - 1))), v, old)
-        self._sync_spec_mask()
         return self._outputs(self._observation(), False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         nb = self._nb
         bf = self._buffers
-        action = tensordict.get("action")
+        if not self._started:
+            raise RuntimeError("IntersectionEnv.step called before reset(): call env.reset() first")
+        action = tensordict.get("action", None)
+        if action is None:
+            raise KeyError(
+                f"IntersectionEnv.step: the tensordict has no 'action' entry (keys: {sorted(map(str, tensordict.keys()))}); "
+                f"set td['action'] to an int64 tensor of shape {list(self.batch_size)} in 0..{FALLBACK_ACTION}"
+            )
         if action.dtype.is_floating_point or action.dtype == torch.bool or action.numel() != nb:
             raise ValueError(
                 f"action must be an integer tensor of shape {list(self.batch_size)} with values in "
@@ -448,7 +616,12 @@ class IntersectionEnv(EnvBase):
         a = action.reshape(nb)
         if a.dtype != torch.int64:
             a = a.to(torch.int64)
-        n_sub = self._schedule[self._phase % len(self._schedule)]
+        L = len(self._schedule)
+        subs = [self._schedule[p % L] for p in self._phases]
+        n_sub = max(subs)
+        n_sub_B = None
+        if min(subs) != n_sub:  # seed groups at different phases: per-row step counts
+            n_sub_B = torch.tensor(subs, dtype=torch.int64, device=self.device).repeat_interleave(self._group_rows)
         new, obs, viol = self._step_fn(
             bf["pos_BV"],
             bf["vel_BV"],
@@ -477,11 +650,12 @@ class IntersectionEnv(EnvBase):
             bf["_c_ego_scale"],
             bf["_c_slot_scale"],
             n_sub,
+            n_sub_B,
             *self._step_floats,
         )
         if self.config.check_actions and bool(viol.any()):
             raise ValueError(self._describe_violation(a, viol))
-        self._phase += 1
+        self._phases = [p + 1 for p in self._phases]
         bf["decisions_B"] = bf["decisions_B"] + (~bf["done_B1"]).squeeze(1)
         bf.update(zip(self._STEP_KEYS, new))
         return self._outputs(obs, True)

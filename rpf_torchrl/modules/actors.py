@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential, dispatch, skip_existing
 from torch import Tensor
-from torchrl.data import Categorical
+from torchrl.data import Categorical, Composite
 from torchrl.modules import EGreedyModule
 
 from rpf_torchrl.modules.ensemble import EnsembleQNetwork, EnsembleQNetworkMode, make_ensemble_value_module
@@ -31,6 +31,7 @@ __all__ = [
     "make_gated_actor",
     "make_dqn_actor",
     "EnsembleActor",
+    "LearnedActionEGreedyModule",
 ]
 
 # Same value as the env's constant (not imported on purpose: modules do not depend on envs/).
@@ -68,6 +69,10 @@ class _KeyedModule(TensorDictModuleBase):
         if self.action_mask_key is None:
             return torch.ones(q_BA.shape, dtype=torch.bool, device=q_BA.device)
         mask_BA = tensordict.get(self.action_mask_key)
+        if mask_BA.shape[-1] > q_BA.shape[-1]:
+            # an env's mask may carry more columns than the learned actions (the intersection's
+            # 7th, the fallback): the first A columns are the learned actions' mask
+            mask_BA = mask_BA[..., : q_BA.shape[-1]]
         if mask_BA.shape != q_BA.shape:
             raise ValueError(
                 f"{self.action_mask_key!r} has shape {tuple(mask_BA.shape)}, expected {tuple(q_BA.shape)}"
@@ -363,6 +368,30 @@ def make_gated_actor(
     )
 
 
+class LearnedActionEGreedyModule(EGreedyModule):
+    """TorchRL's :class:`~torchrl.modules.EGreedyModule` whose mask is the first ``spec.n`` columns of ``action_mask``.
+
+    The env's ``action_mask`` may be wider than the learned actions (the intersection's is
+    ``[*B, 7]``, column 6 the fallback a_safe): random actions stay among the ``n`` learned ones
+    (never the fallback). Same draws as ``EGreedyModule`` for a mask of width ``n``.
+    """
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        key = self.action_mask_key
+        mask = None if key is None else tensordict.get(key, None)
+        spec = self.spec
+        if isinstance(spec, Composite):
+            spec = spec[self.action_key]
+        n = int(spec.space.n)
+        if mask is None or mask.shape[-1] == n:
+            return super().forward(tensordict)
+        view = tensordict.empty()
+        view.set(self.action_key, tensordict.get(self.action_key))
+        view.set(key, mask[..., :n])
+        tensordict.set(self.action_key, super().forward(view).get(self.action_key))
+        return tensordict
+
+
 def make_dqn_actor(
     net: EnsembleQNetwork,
     *,
@@ -402,7 +431,7 @@ def make_dqn_actor(
         action_mask_key=action_mask_key,
         action_key=action_key,
     )
-    egreedy = EGreedyModule(
+    egreedy = LearnedActionEGreedyModule(
         spec=Categorical(net.n_actions, dtype=torch.int64),
         eps_init=float(eps_init),
         eps_end=float(eps_end),

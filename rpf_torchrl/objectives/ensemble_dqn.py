@@ -252,6 +252,7 @@ class EnsembleDQNLoss(LossModule):
     def _masked_argmax(q: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         if mask is None:
             return q.argmax(-1, keepdim=True)
+        mask = mask[..., : q.shape[-1]]  # the learned actions' columns (an env mask may add the fallback)
         # a row without any available action falls back to all actions (terminal s' only)
         mask = mask | ~mask.any(-1, keepdim=True)
         return torch.where(mask, q, torch.finfo(q.dtype).min).argmax(-1, keepdim=True)
@@ -353,7 +354,7 @@ class EnsembleDQNLoss(LossModule):
                 obs_KMO,
                 next_obs_KMO,
                 action,
-                next_td.get(keys.action_mask) if self.use_action_mask else None,
+                next_td.get(keys.action_mask)[..., : net.n_actions] if self.use_action_mask else None,
                 reward.reshape(action.shape),
                 terminated.reshape(action.shape),
                 gamma,

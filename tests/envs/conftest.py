@@ -3,7 +3,8 @@ import torch
 
 
 def _random_legal(mask: torch.Tensor, g: torch.Generator) -> torch.Tensor:
-    """Uniformly random legal learned action per row of ``mask`` ``[*B, 6]``."""
+    """Uniformly random legal learned action per row of ``mask`` ``[*B, 7]`` (its first 6 columns)."""
+    mask = mask[..., :6]
     scores = torch.rand(mask.shape, generator=g)
     scores = torch.where(mask, scores, torch.full_like(scores, -1.0))
     return scores.argmax(-1)

@@ -80,14 +80,14 @@ def test_observations_stay_in_bounds(seed, ood, n_min, w_single, stop_p):
     g = torch.Generator().manual_seed(seed)
     td = env.reset()
     for _ in range(40):
-        scores = torch.where(td["action_mask"], torch.rand(16, 6, generator=g), torch.full((16, 6), -1.0))
+        scores = torch.where(td["action_mask"][:, :6], torch.rand(16, 6, generator=g), torch.full((16, 6), -1.0))
         td["action"] = scores.argmax(-1)
         out, td = env.step_and_maybe_reset(td)
         obs = out["next", "observation"]
         assert obs.dtype == torch.float32 and torch.isfinite(obs).all()
         assert (obs.abs() <= 1.0).all()
         # an empty slot is all -1, an occupied slot has an in-range speed (never the -1 code)
-        occ = out["next", "action_mask"][:, 2:]
+        occ = out["next", "action_mask"][:, 2:6]
         slots = obs[:, 3:].reshape(16, 4, 6)
         assert (slots[~occ] == -1).all() and (slots[occ][:, 4] >= 0).all()
 
@@ -125,10 +125,10 @@ def test_gymnasium_registration_and_checker():
     env = gym.make(E.GYM_ID)
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=3)
-    assert obs["observation"].shape == (27,) and obs["action_mask"].shape == (6,)
+    assert obs["observation"].shape == (27,) and obs["action_mask"].shape == (7,)
     for _ in range(30):
         a = env.action_space.sample()
-        assert a < 6 and info["action_mask"][a]
+        assert a < 7 and info["action_mask"][a] and obs["action_mask"][6] == 1
         obs, r, term, trunc, info = env.step(a)
         if term or trunc:
             obs, info = env.reset()
@@ -138,10 +138,10 @@ def test_gymnasium_registration_and_checker():
 def test_gym_rejects_masked_actions_and_renders():
     env = gym.make(E.GYM_ID, render_mode="rgb_array", n_vehicles_min=1, n_vehicles_max=1)
     obs, info = env.reset(seed=0)
-    assert list(obs["action_mask"]) == [1, 1, 1, 0, 0, 0]
+    assert list(obs["action_mask"]) == [1, 1, 1, 0, 0, 0, 1]
     with pytest.raises(ValueError, match="masked"):
         env.step(5)
     obs, r, term, trunc, info = env.step(6)  # the fallback is accepted
     assert env.render().shape[2] == 3
     seen = {int(env.action_space.sample()) for _ in range(200)}
-    assert seen == {0, 1, 2}
+    assert seen == {0, 1, 2, 6}

@@ -35,15 +35,13 @@ def test_check_env_specs(batch_size, backend):
     check_env_specs(env, seed=0)
     td = env.reset()
     assert td["observation"].shape == (*batch_size, OBS_DIM)
-    assert td["action_mask"].shape == (*batch_size, N_ACTIONS)
-    assert env.action_spec.n == N_ACTIONS + 1
-    # the spec's mask follows the legal learned actions and never includes the fallback
-    mask = env.action_spec.mask
-    assert not mask[..., FALLBACK_ACTION].any()
-    assert torch.equal(mask[..., :N_ACTIONS], td["action_mask"])
+    assert td["action_mask"].shape == (*batch_size, N_ACTIONS + 1)
+    assert env.action_spec.n == N_ACTIONS + 1 and env.action_spec.mask is None
+    # the fallback is always legal; random actions come from the tensordict's mask
+    assert td["action_mask"][..., FALLBACK_ACTION].all()
     for _ in range(20):
         a = env.rand_action(td.clone())["action"]
-        assert td["action_mask"].reshape(-1, N_ACTIONS).gather(1, a.reshape(-1, 1)).all()
+        assert td["action_mask"].reshape(-1, N_ACTIONS + 1).gather(1, a.reshape(-1, 1)).all()
 
 
 def test_backends_agree(random_legal, gen):
@@ -153,7 +151,7 @@ def test_jerk_and_acceleration_limits(random_legal, gen):
 def test_take_way_on_empty_road_reaches_goal():
     env = IntersectionEnv(batch_size=[16], seed=0, n_vehicles_min=0, n_vehicles_max=0)
     td = env.reset()
-    assert not td["action_mask"][:, 1 + 1 :].any() and td["action_mask"][:, :2].all()
+    assert not td["action_mask"][:, 2:6].any() and td["action_mask"][:, [0, 1, 6]].all()
     assert (td["observation"][:, 3:] == -1).all()
     done = torch.zeros(16, dtype=torch.bool)
     for _ in range(80):
@@ -393,7 +391,6 @@ def test_state_dict_round_trip_resumes_identically(random_legal):
     other.reset()
     other.load_state_dict(sd)
     assert torch.equal(cont(other, td_saved.clone()), ref)
-    assert torch.equal(other.action_spec.mask, env.action_spec.mask)
     assert "_extra_state" in sd and "pos_BV" in sd
 
 

@@ -348,3 +348,22 @@ def test_actor_direct_call_equals_tensordict_sequential(factory):
     actor(inputs.clone())
     assert calls
     handle.remove()
+
+
+def test_actors_read_the_learned_columns_of_a_wider_env_mask():
+    """The env's mask is [*B, 7] with the fallback (column 6) always True: actors use columns 0..5;
+    the DQN's random actions are among the 6 learned actions, never the fallback."""
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=1, prior_scale=0.0)
+    mask7 = torch.zeros(500, 7, dtype=torch.bool)
+    mask7[:, [1, 4, 6]] = True
+    obs = torch.rand(500, 27) * 2 - 1
+    actor = make_dqn_actor(net, eps_init=1.0, eps_end=1.0)
+    with set_exploration_type(ExplorationType.RANDOM):
+        a = actor(TensorDict(observation=obs, action_mask=mask7, batch_size=[500]))["action"]
+    assert set(a.tolist()) == {1, 4}
+    gated = make_gated_actor(net, cv_safe=float("inf"))(TensorDict(observation=obs, action_mask=mask7, batch_size=[500]))
+    assert set(gated["action"].tolist()) <= {1, 4}
+    idx = torch.zeros(500, dtype=torch.int64)
+    th = make_thompson_actor(net)(TensorDict(observation=obs, action_mask=mask7, ensemble_index=idx, batch_size=[500]))
+    assert set(th["action"].tolist()) <= {1, 4}

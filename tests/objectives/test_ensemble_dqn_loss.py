@@ -382,3 +382,21 @@ def test_direct_path_honours_hooks_and_device_moves():
     assert "_cache_fast_weights" not in loss_fn.__dict__
     out = loss_fn(batch(2, 4).apply(lambda t: t.double() if t.is_floating_point() else t))
     assert out["loss"].dtype == torch.float64
+
+
+def test_env_mask_with_a_fallback_column_is_cut_to_the_learned_actions():
+    """The env's action_mask is [*B, 7] (column 6 the fallback, always True); the loss reads its first 6."""
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=3)
+    perturb_(net, scale=0.2)
+    narrow = batch(3, 16)
+    wide = narrow.clone()
+    ones = torch.ones(3, 16, 1, dtype=torch.bool)
+    wide["action_mask"] = torch.cat([narrow["action_mask"], ones], -1)
+    wide["next", "action_mask"] = torch.cat([narrow["next", "action_mask"], ones], -1)
+    for analytic_grad in (False, True):
+        loss = EnsembleDQNLoss(net, analytic_grad=analytic_grad)
+        for key in ("loss", "td_error", "target_mean"):
+            assert torch.equal(loss(wide)[key].detach(), loss(narrow)[key].detach()), (analytic_grad, key)
+        out_w, out_n = loss.loss_and_grad(wide), loss.loss_and_grad(narrow)
+        assert torch.equal(out_w["loss"], out_n["loss"])
