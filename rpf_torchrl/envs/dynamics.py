@@ -39,19 +39,136 @@ distance to get the gap; +inf when there is no leader), 3 ``sp0``, 4 ``lo`` / 5 
 without jerk limit).
 """
 
-from __future__ import annotations
 
-from typing import List, Optional, Tuple
+from typing import List, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
 
-__all__ = ["decision_step", "build_observation", "sample_episodes", "N_PARAMS", "FAR"]
+__all__ = [
+    "decision_step",
+    "build_observation",
+    "sample_episodes",
+    "StepConstants",
+    "EpisodeParams",
+    "State",
+    "StepResult",
+    "SampleParams",
+    "Scenario",
+    "N_PARAMS",
+    "FAR",
+]
 
 #: number of per-decision parameters per column (see the module docstring)
 N_PARAMS = 7
 #: x coordinate used for the lane of an empty slot ("far away": never interacts, never NaN)
 FAR = 1.0e4
+
+
+class StepConstants(NamedTuple):
+    """Constants of :func:`decision_step`, fixed for the env's life (from the config)."""
+
+    col_m: Tensor  # [V] leader-distance factor per column (0 for the ego, 1 for the others)
+    col_tb: Tensor  # [V] 'behind' time gap (ego: follow_behind_time_gap; others 0)
+    col_t: Tensor  # [V] IDM time gap × √a_max
+    col_wrap: Tensor  # [V] re-entry threshold (−inf for the ego)
+    ego_scale: Tensor  # [3] observation scales of the ego features
+    slot_scale: Tensor  # [6] observation scales of a slot's features
+    max_steps: int  # simulation steps before the timeout
+    dt: float  # simulation step Δτ (s)
+    ring: float  # length of the crossing road's ring (m)
+    s0: float  # IDM jam distance
+    amax: float  # IDM maximum acceleration a
+    k_dv: float  # 1 / (2√(ab)), the IDM's Δv factor
+    delta: float  # IDM exponent δ
+    stop_duration: float  # time a stopping vehicle stands at its line (s)
+    near_stop: float  # "stands at its line" within this distance of it (m)
+    r_coll: float  # collision threshold of the centre distances (m)
+    pen_coef: float  # jerk penalty per (Δa)² of a simulation step
+    half_extent: float  # lane_width/2 + vehicle_length/2
+
+
+class EpisodeParams(NamedTuple):
+    """Per-episode tensors drawn by :func:`sample_episodes` and read by :func:`decision_step`."""
+
+    ego_tab: Tensor  # [B, A, F] ego parameters per action
+    ego_lead_tab: Tensor  # [B, A] ego leader column per action
+    prm_o: Tensor  # [B, F, N] parameters of the others
+    lead_o: Tensor  # [B, N] their leader columns
+    inv_v0: Tensor  # [B, V] a_max^(1/δ)/v0
+    wait_dt: Tensor  # [B, V] 1 for stopping vehicles, 0 otherwise
+    xl: Tensor  # [B, N] lane x per slot (FAR when empty)
+    active: Tensor  # [B, N] bool occupied slots
+    goal_pos: Tensor  # [B, 1] ego pos of the goal
+    legal: Tensor  # [B, A] bool legal actions
+
+
+class State(NamedTuple):
+    """Dynamic state of every row (``[B, V]`` with column 0 the ego, flags ``[B, 1]``)."""
+
+    pos: Tensor
+    vel: Tensor
+    acc: Tensor
+    wait: Tensor  # time a stopping vehicle has stood at its line
+    collision: Tensor
+    goal_reached: Tensor
+    terminated: Tensor
+    truncated: Tensor
+    sim_steps: Tensor  # [B] int64 simulation steps taken in the episode
+
+
+class StepResult(NamedTuple):
+    """What :func:`decision_step` returns."""
+
+    state: State
+    reward: Tensor  # [B, 1]
+    done: Tensor  # [B, 1] bool
+    observation: Tensor  # [B, 27]
+    violation: Tensor  # [B] bool: live rows whose action is out of range or masked
+
+
+class SampleParams(NamedTuple):
+    """Constants of :func:`sample_episodes` (from the config)."""
+
+    scen_cum: Tensor  # cumulative scenario probabilities
+    scen_code: Tensor  # scenario codes (0 single, 1 bidirectional) in config order
+    act_lo: Tensor  # [A] acceleration lower bound per ego action
+    act_hi: Tensor  # [A] acceleration upper bound per ego action
+    act_jl: Tensor  # [A] largest acceleration change per step per ego action
+    n_min: int
+    n_max: int
+    lane_width: float
+    length: float
+    goal_distance: float
+    ego_d_min: float
+    ego_d_max: float
+    other_d_min: float
+    other_d_max: float
+    spawn_gap: float
+    speed_min: float
+    speed_max: float
+    ood_speed: float  # <= 0: no OOD speed
+    stop_probability: float
+    top_probability: float
+    ego_speed: float
+    ego_v0: float
+    ring: float
+    other_max_decel: float
+    amax: float
+    delta: float
+
+
+class Scenario(NamedTuple):
+    """Descriptive per-episode tensors drawn by :func:`sample_episodes` (not needed to step)."""
+
+    scenario: Tensor  # [B] int64 code
+    n: Tensor  # [B] number of vehicles
+    pos: Tensor  # [B, V] start positions
+    vel: Tensor  # [B, V] start speeds
+    from_top: Tensor  # [B, N] bool
+    stop: Tensor  # [B, N] bool stopping vehicles
+    desired: Tensor  # [B, N] desired speeds
+    sp_give: Tensor  # [B, 1] ego pos of the give-way stop point
 
 
 def build_observation(
@@ -81,116 +198,130 @@ def build_observation(
     return torch.cat([ego.clamp(-1.0, 1.0), slots.flatten(1)], 1)
 
 
-def decision_step(
-    pos: Tensor,
-    vel: Tensor,
-    acc: Tensor,
-    wait: Tensor,
-    action: Tensor,
-    legal: Tensor,
-    terminated: Tensor,
-    truncated: Tensor,
-    collision: Tensor,
-    goal_reached: Tensor,
-    sim_steps: Tensor,
-    ego_tab: Tensor,
-    ego_lead_tab: Tensor,
-    prm_o: Tensor,
-    lead_o: Tensor,
+def action_params(
+    action: Tensor, live: Tensor, wait: Tensor, ep: EpisodeParams, stop_duration: float
+) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Per-decision parameters of every column: the ego's from its action, the others' from the episode.
+
+    Returns ``(thr, alt_c, cpen, sp0, lo, hi, jl, lead, violation)``: ``[B, V]`` each (``lead``
+    int64 leader columns), ``violation`` ``[B]`` bool (live rows with an out-of-range or masked action).
+    A stopping vehicle's stop line is dropped (``sp0 = -inf``) once it has stood there ``stop_duration``.
+    """
+    B = action.shape[0]
+    a_c = action.clamp(0, 6)
+    violation = ((action != a_c) | ~ep.legal.gather(1, a_c.unsqueeze(1)).squeeze(1)) & live.squeeze(1)
+    row = ep.ego_tab.gather(1, a_c.view(B, 1, 1).expand(B, 1, ep.ego_tab.shape[2])).transpose(1, 2)
+    prm = torch.cat([row, ep.prm_o], 2)
+    thr, alt_c, cpen, sp0, lo, hi, jl = prm.unbind(1)
+    lead = torch.cat([ep.ego_lead_tab.gather(1, a_c.unsqueeze(1)), ep.lead_o], 1)
+    sp0 = torch.where(wait < stop_duration, sp0, torch.full_like(sp0, -float("inf")))
+    return thr, alt_c, cpen, sp0, lo, hi, jl, lead, violation
+
+
+def idm_acceleration(
+    p: Tensor,
+    v: Tensor,
+    lead: Tensor,
+    thr: Tensor,
+    alt_c: Tensor,
+    cpen: Tensor,
+    sp0: Tensor,
     inv_v0: Tensor,
-    wait_dt: Tensor,
-    xl: Tensor,
-    active: Tensor,
-    goal_pos: Tensor,
-    col_m: Tensor,
-    col_tb: Tensor,
-    col_t: Tensor,
-    col_wrap: Tensor,
-    ego_scale: Tensor,
-    slot_scale: Tensor,
+    c: StepConstants,
+    s0s: float,
+    k_s: float,
+) -> Tensor:
+    """IDM acceleration ``[B, V]`` towards the nearer of the moving leader and the standing obstacle.
+
+    ``s0s`` = s0·√a_max and ``k_s`` = k_dv·√a_max (a_max folded in: a = a_max − (v a_max^(1/δ)/v0)^δ − (√a_max s*/s)²).
+    """
+    # moving leader: gap to the vehicle ahead (ring) or to the projected car j (ego)
+    raw = p - p.gather(1, lead)
+    lv = v.gather(1, lead)
+    alt = torch.addcmul(torch.addcmul(alt_c, raw, c.col_m), c.col_tb, v)
+    gd = (torch.where(raw < thr, alt, raw) + cpen).clamp_min(1e-3)
+    # standing obstacle (intersection start for give way / fallback, stop line), if ahead
+    gs = p - sp0
+    gs = torch.where(gs > 0, gs, torch.full_like(gs, float("inf")))
+    to_obstacle = gs < gd
+    gap = torch.where(to_obstacle, gs, gd)
+    dv = torch.where(to_obstacle, v, v - lv)
+    ss = (v * torch.add(c.col_t, dv, alpha=k_s)).clamp_min(0.0) + s0s
+    return (c.amax - (v * inv_v0).pow(c.delta)) - (ss / gap).square()
+
+
+def events(
+    P: Tensor, ep: EpisodeParams, c: StepConstants, live: Tensor, n_sub: int, n_sub_B: Optional[Tensor]
+) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Collision and goal over the decision's steps; the first event ends the episode.
+
+    ``P`` ``[B, S+1, V]`` positions (index 0 = before the step). Returns ``(coll, goal, before, k)``:
+    ``[B, 1]`` bool collision / goal, ``before`` ``[B, S]`` bool steps before the event (those that
+    count), ``k`` ``[B, 1]`` int64 history index of the state to keep (0 for rows already done).
+    """
+    Pn = P[:, 1:]
+    pe = Pn[:, :, :1]
+    coll_BS = (((pe + ep.xl.unsqueeze(1)).abs() < c.r_coll) & (Pn[:, :, 1:].abs() < c.r_coll)).any(2)
+    ev = coll_BS | (Pn[:, :, 0] <= ep.goal_pos)
+    if n_sub_B is not None:  # rows with fewer steps (seed groups at different phases) ignore the extra ones
+        valid = torch.arange(n_sub, device=P.device).unsqueeze(0) < n_sub_B.unsqueeze(1)
+        ev = ev & valid
+        before = (ev.cumsum(1) == 0) & valid
+    else:
+        before = ev.cumsum(1) == 0
+    cum = ev.cumsum(1)
+    coll = (coll_BS & ev & (cum == 1)).any(1, keepdim=True) & live
+    ended = ev.any(1, keepdim=True) & live
+    goal = ended & ~coll
+    if n_sub_B is None:
+        k = ((before.sum(1, keepdim=True) + 1).clamp_max(n_sub)) * live
+    else:
+        k = torch.minimum(before.sum(1, keepdim=True) + 1, n_sub_B.unsqueeze(1)) * live
+    return coll, goal, before, k
+
+
+def reward_of(coll: Tensor, goal: Tensor, da_ego: Tensor, before: Tensor, live: Tensor, pen_coef: float) -> Tensor:
+    """+1 goal, −1 collision, minus ``pen_coef·Σ Δa²`` over the counted steps (``da_ego`` ``[B, S]``); 0 if done."""
+    jerk_pen = (da_ego.square() * before).sum(1, keepdim=True) * pen_coef
+    return torch.where(live, (goal.to(da_ego.dtype) - coll.to(da_ego.dtype)) - jerk_pen, torch.zeros_like(jerk_pen))
+
+
+def decision_step(
+    state: State,
+    action: Tensor,
+    ep: EpisodeParams,
+    c: StepConstants,
     n_sub: int,
-    n_sub_B: Optional[Tensor],
-    max_steps: int,
-    dt: float,
-    ring: float,
-    s0: float,
-    amax: float,
-    k_dv: float,
-    delta: float,
-    stop_duration: float,
-    near_stop: float,
-    r_coll: float,
-    pen_coef: float,
-    half_extent: float,
-) -> Tuple[List[Tensor], Tensor, Tensor]:
-    """Simulate one decision (``n_sub`` simulation steps of ``dt``) for every row.
+    n_sub_B: Optional[Tensor] = None,
+) -> StepResult:
+    """Simulate one decision (``n_sub`` simulation steps of ``c.dt``) for every row.
 
     Shapes: ``B`` rows, ``V = 5`` columns, ``N = 4`` slots, ``A = 7`` actions, ``F = 7`` params.
-
-    Args:
-        pos, vel, acc, wait: ``[B, V]`` state (``wait``: time a stopping vehicle has stood at its line).
-        action: ``[B]`` int64 decisions (0..6). legal: ``[B, A]`` bool legal actions.
-        terminated, truncated, collision, goal_reached: ``[B, 1]`` bool flags before the step; rows
-            already done are not simulated (their state is returned unchanged, reward 0).
-        sim_steps: ``[B]`` int64 simulation steps taken so far in the episode.
-        ego_tab: ``[B, A, F]`` ego parameters per action; ego_lead_tab: ``[B, A]`` ego leader column.
-        prm_o: ``[B, F, N]`` parameters of the others; lead_o: ``[B, N]`` their leader columns.
-        inv_v0: ``[B, V]`` a_max^(1/δ)/v0 (IDM free-road term folded with a_max).
-        wait_dt: ``[B, V]`` 1 for stopping vehicles, 0 otherwise. xl: ``[B, N]`` lane x per slot.
-        active: ``[B, N]`` bool occupied slots. goal_pos: ``[B, 1]`` ego ``pos`` of the goal.
-        col_m, col_tb, col_t, col_wrap: ``[V]`` per-column constants (leader-distance factor,
-            behind time gap, √a_max-scaled IDM time gap, re-entry threshold).
-
-    Returns:
-        ``(new, obs, violation)``: ``new`` = [pos, vel, acc, wait, reward [B,1], collision, goal,
-        terminated, truncated, done ([B,1] bool), sim_steps [B]]; ``obs`` ``[B, 27]``;
-        ``violation`` ``[B]`` bool, live rows whose action is out of range or masked.
+    ``action`` ``[B]`` int64 decisions (0..6). Rows already done are not simulated (state returned
+    unchanged, reward 0). ``n_sub_B`` ``[B]`` (optional): per-row step counts ``<= n_sub`` (seed
+    groups at different phases of the schedule).
     """
-    B = pos.shape[0]
-    V = pos.shape[1]
-    inf_t = torch.full_like(pos, float("inf"))
-    ninf_t = -inf_t
-    zero_t = torch.zeros_like(pos)
-    live = ~(terminated | truncated)
-    a_c = action.clamp(0, 6)
-    violation = ((action != a_c) | ~legal.gather(1, a_c.unsqueeze(1)).squeeze(1)) & live.squeeze(1)
-
-    # ---- per-decision parameters: ego column from the action, others from the episode ------
-    row = ego_tab.gather(1, a_c.view(B, 1, 1).expand(B, 1, ego_tab.shape[2])).transpose(1, 2)
-    prm = torch.cat([row, prm_o], 2)
-    thr, alt_c, cpen, sp0, lo, hi, jl = prm.unbind(1)
-    lead = torch.cat([ego_lead_tab.gather(1, a_c.unsqueeze(1)), lead_o], 1)
-    sp0 = torch.where(wait < stop_duration, sp0, ninf_t)
+    B = state.pos.shape[0]
+    V = state.pos.shape[1]
+    live = ~(state.terminated | state.truncated)
+    thr, alt_c, cpen, sp0, lo, hi, jl, lead, violation = action_params(action, live, state.wait, ep, c.stop_duration)
     njl = -jl
-    half_dt = 0.5 * dt
-    sq_a = amax**0.5
-    s0s = s0 * sq_a
-    k_s = k_dv * sq_a
+    half_dt = 0.5 * c.dt
+    sq_a = c.amax**0.5
+    s0s = c.s0 * sq_a
+    k_s = c.k_dv * sq_a
 
-    pos_l: List[Tensor] = [pos]
-    vel_l: List[Tensor] = [vel]
-    acc_l: List[Tensor] = [acc]
+    pos_l: List[Tensor] = [state.pos]
+    vel_l: List[Tensor] = [state.vel]
+    acc_l: List[Tensor] = [state.acc]
     da_l: List[Tensor] = []
-    p, v, a = pos, vel, acc
+    p, v, a = state.pos, state.vel, state.acc
     for _ in range(n_sub):
-        # moving leader: gap to the vehicle ahead (ring) or to the projected car j (ego)
-        raw = p - p.gather(1, lead)
-        lv = v.gather(1, lead)
-        alt = torch.addcmul(torch.addcmul(alt_c, raw, col_m), col_tb, v)
-        gd = (torch.where(raw < thr, alt, raw) + cpen).clamp_min(1e-3)
-        # standing obstacle (intersection start for give way / fallback, stop line), if ahead
-        gs = p - sp0
-        gs = torch.where(gs > 0, gs, inf_t)
-        to_obstacle = gs < gd
-        gap = torch.where(to_obstacle, gs, gd)
-        dv = torch.where(to_obstacle, v, v - lv)
-        # IDM, a_max folded in: a = a_max - (v a_max^(1/δ)/v0)^δ - (√a_max s*/s)²
-        ss = (v * torch.add(col_t, dv, alpha=k_s)).clamp_min(0.0) + s0s
-        a_idm = (amax - (v * inv_v0).pow(delta)) - (ss / gap).square()
+        a_idm = idm_acceleration(p, v, lead, thr, alt_c, cpen, sp0, ep.inv_v0, c, s0s, k_s)
         # acceleration and jerk limits (only the ego has finite jerk limits)
         da = (torch.clamp(a_idm, lo, hi) - a).clamp(njl, jl)
         a = a + da
-        v_new = torch.add(v, a, alpha=dt).clamp_min(0.0)
+        v_new = torch.add(v, a, alpha=c.dt).clamp_min(0.0)
         p = torch.sub(p, v + v_new, alpha=half_dt)
         v = v_new
         pos_l.append(p)
@@ -198,164 +329,101 @@ def decision_step(
         acc_l.append(a)
         da_l.append(da)
 
-    # ---- events over the decision's steps: first collision / goal ends the episode ---------
     P = torch.stack(pos_l, 1)  # [B, S+1, V]; index 0 = state before the step
-    Pn = P[:, 1:]
-    pe = Pn[:, :, :1]
-    coll_BS = (((pe + xl.unsqueeze(1)).abs() < r_coll) & (Pn[:, :, 1:].abs() < r_coll)).any(2)
-    ev = coll_BS | (Pn[:, :, 0] <= goal_pos)
-    if n_sub_B is not None:  # rows with fewer steps (seed groups at different phases) ignore the extra ones
-        valid = torch.arange(n_sub, device=pos.device).unsqueeze(0) < n_sub_B.unsqueeze(1)
-        ev = ev & valid
-        before = (ev.cumsum(1) == 0) & valid
-    else:
-        before = ev.cumsum(1) == 0
-    cum = ev.cumsum(1)
-    jerk_pen = (torch.stack(da_l, 1)[:, :, 0].square() * before).sum(1, keepdim=True) * pen_coef
-    coll = (coll_BS & ev & (cum == 1)).any(1, keepdim=True) & live
-    ended = ev.any(1, keepdim=True) & live
-    goal = ended & ~coll
-    # index (in the history) of the state to keep: the terminal step, the last step, or 0 if done
-    if n_sub_B is None:
-        k = ((before.sum(1, keepdim=True) + 1).clamp_max(n_sub)) * live
-    else:
-        k = torch.minimum(before.sum(1, keepdim=True) + 1, n_sub_B.unsqueeze(1)) * live
+    coll, goal, before, k = events(P, ep, c, live, n_sub, n_sub_B)
+    reward = reward_of(coll, goal, torch.stack(da_l, 1)[:, :, 0], before, live, c.pen_coef)
     H = torch.cat([P, torch.stack(vel_l, 1), torch.stack(acc_l, 1)], 2)
     Hk = H.gather(1, k.unsqueeze(2).expand(B, 1, 3 * V)).squeeze(1)
     pos_f, vel_f, acc_f = Hk.split(V, 1)
     vel_f = vel_f.contiguous()  # contiguous state (stable strides: no torch.compile recompiles)
     acc_f = acc_f.contiguous()
-    reward = torch.where(live, (goal.to(pos.dtype) - coll.to(pos.dtype)) - jerk_pen, zero_t[:, :1])
     # stopping vehicles count the time they stand at their stop line (once per decision)
     gsf = pos_f - sp0
-    standing = (gsf > 0) & (gsf < near_stop) & (vel_f < 0.05)
+    standing = (gsf > 0) & (gsf < c.near_stop) & (vel_f < 0.05)
     if n_sub_B is None:
-        wait_f = torch.where(standing, wait + wait_dt * (float(n_sub) * dt), wait)
+        wait_f = torch.where(standing, state.wait + ep.wait_dt * (float(n_sub) * c.dt), state.wait)
     else:  # the same float32 value per row as float(n_sub) * dt
-        t_dec = (n_sub_B.to(torch.float64) * dt).to(pos.dtype).unsqueeze(1)
-        wait_f = torch.where(standing, wait + wait_dt * t_dec, wait)
+        t_dec = (n_sub_B.to(torch.float64) * c.dt).to(state.pos.dtype).unsqueeze(1)
+        wait_f = torch.where(standing, state.wait + ep.wait_dt * t_dec, state.wait)
     # re-entry at the start of the road (constant flow)
-    wrapped = pos_f < col_wrap
-    pos_f = torch.where(wrapped, pos_f + ring, pos_f)
-    wait_f = torch.where(wrapped, zero_t, wait_f)
+    wrapped = pos_f < c.col_wrap
+    pos_f = torch.where(wrapped, pos_f + c.ring, pos_f)
+    wait_f = torch.where(wrapped, torch.zeros_like(wait_f), wait_f)
 
-    sim_new = sim_steps + k.squeeze(1)
-    term_new = terminated | coll | goal
-    trunc_new = truncated | (live & ~ended & (sim_new.unsqueeze(1) >= max_steps))
-    obs = build_observation(pos_f, vel_f, acc_f, xl, active, goal_pos, half_extent, ego_scale, slot_scale)
-    new = [
-        pos_f,
-        vel_f,
-        acc_f,
-        wait_f,
-        reward,
-        collision | coll,
-        goal_reached | goal,
-        term_new,
-        trunc_new,
-        term_new | trunc_new,
-        sim_new,
-    ]
-    return new, obs, violation
+    sim_new = state.sim_steps + k.squeeze(1)
+    ended = coll | goal
+    term_new = state.terminated | ended
+    trunc_new = state.truncated | (live & ~ended & (sim_new.unsqueeze(1) >= c.max_steps))
+    obs = build_observation(pos_f, vel_f, acc_f, ep.xl, ep.active, ep.goal_pos, c.half_extent, c.ego_scale, c.slot_scale)
+    new = State(pos_f, vel_f, acc_f, wait_f, state.collision | coll, state.goal_reached | goal, term_new, trunc_new, sim_new)
+    return StepResult(new, reward, term_new | trunc_new, obs, violation)
 
 
-def sample_episodes(
-    U: Tensor,
-    scen_cum: Tensor,
-    scen_code: Tensor,
-    act_lo: Tensor,
-    act_hi: Tensor,
-    act_jl: Tensor,
-    n_min: int,
-    n_max: int,
-    lane_width: float,
-    length: float,
-    goal_distance: float,
-    ego_d_min: float,
-    ego_d_max: float,
-    other_d_min: float,
-    other_d_max: float,
-    spawn_gap: float,
-    speed_min: float,
-    speed_max: float,
-    ood_speed: float,
-    stop_probability: float,
-    top_probability: float,
-    ego_speed: float,
-    ego_v0: float,
-    ring: float,
-    other_max_decel: float,
-    amax: float,
-    delta: float,
-) -> List[Tensor]:
+def sample_episodes(U: Tensor, p: SampleParams) -> Tuple[EpisodeParams, Scenario]:
     """Draw new episodes from uniforms ``U`` ``[B, 19]`` (all 19 columns always used, in order).
 
     Column use: 0 scenario, 1 number of vehicles N, 2 ego start distance, 3..6 slot start
     positions, 7..10 desired speeds, 11..14 stop intentions, 15..18 lanes (bidirectional only).
-    ``ood_speed <= 0`` means no OOD speed; otherwise it replaces every drawn desired speed (the
+    ``p.ood_speed <= 0`` means no OOD speed; otherwise it replaces every drawn desired speed (the
     draws are the same, so a seed gives the same scenarios with only the speeds changed).
 
     Slots 0..N-1 (observation slots 1..N) are the vehicles in generation order. On each lane the
     start positions are uniform over the configurations in [other_d_min, other_d_max] whose
     centres are at least ``spawn_gap`` apart (sorted-uniform trick), so vehicles never spawn
     overlapping and a slot's position does not depend on its index.
-
-    Returns the list ``[scenario [B], n [B], pos, vel, inv_v0, wait_dt (all [B,V]), xl [B,N],
-    active, from_top, stop ([B,N] bool), desired [B,N], sp_give [B,1], goal_pos [B,1],
-    ego_tab [B,A,F], ego_lead_tab [B,A], prm_o [B,F,N], lead_o [B,N], legal [B,A]]``.
     """
     NV = 4
     inf = float("inf")
-    sidx = (U[:, 0:1] >= scen_cum[:-1].unsqueeze(0)).sum(1)
-    scenario = scen_code[sidx]
+    sidx = (U[:, 0:1] >= p.scen_cum[:-1].unsqueeze(0)).sum(1)
+    scenario = p.scen_code[sidx]
     is_bi = (scenario == 1).unsqueeze(1)
-    n = (n_min + (U[:, 1] * float(n_max - n_min + 1)).floor().to(torch.int64)).clamp(n_min, n_max)
+    n = (p.n_min + (U[:, 1] * float(p.n_max - p.n_min + 1)).floor().to(torch.int64)).clamp(p.n_min, p.n_max)
     slot = torch.arange(NV, device=U.device).unsqueeze(0)
     active = slot < n.unsqueeze(1)
-    half_w = 0.5 * lane_width
+    half_w = 0.5 * p.lane_width
     ul = U[:, 15:19]
-    from_top = torch.where(is_bi, ul < top_probability, torch.ones_like(active))
+    from_top = torch.where(is_bi, ul < p.top_probability, torch.ones_like(active))
     x_lane = torch.where(from_top, torch.full_like(ul, -half_w), torch.full_like(ul, half_w))
     x_lane = torch.where(is_bi, x_lane, torch.zeros_like(ul))
     xl = torch.where(active, x_lane, torch.full_like(ul, 1.0e4))  # FAR
     zero1 = torch.zeros_like(U[:, :1])
     x_first = torch.where(is_bi, zero1 - half_w, zero1)
     x_last = torch.where(is_bi, zero1 + half_w, zero1)
-    pos_e = (ego_d_min + U[:, 2:3] * (ego_d_max - ego_d_min)) - x_first
-    sp_give = 0.5 * length - (x_first - half_w)
-    goal_pos = -(x_last + goal_distance)
+    pos_e = (p.ego_d_min + U[:, 2:3] * (p.ego_d_max - p.ego_d_min)) - x_first
+    sp_give = 0.5 * p.length - (x_first - half_w)
+    goal_pos = -(x_last + p.goal_distance)
     # spawn positions on each lane with a minimum gap
     u = U[:, 3:7]
     same = (from_top.unsqueeze(2) == from_top.unsqueeze(1)) & active.unsqueeze(2) & active.unsqueeze(1)
     rank = (same & (u.unsqueeze(1) < u.unsqueeze(2))).sum(2)
     n_lane = same.sum(2)
-    span = ((other_d_max - other_d_min) - (n_lane - 1).clamp_min(0).to(u.dtype) * spawn_gap).clamp_min(0.0)
-    pos_o = other_d_min + u * span + rank.to(u.dtype) * spawn_gap
+    span = ((p.other_d_max - p.other_d_min) - (n_lane - 1).clamp_min(0).to(u.dtype) * p.spawn_gap).clamp_min(0.0)
+    pos_o = p.other_d_min + u * span + rank.to(u.dtype) * p.spawn_gap
     # leader = cyclic predecessor on the same lane (the order on a ring lane never changes)
     target = torch.remainder(rank - 1, n_lane.clamp_min(1))
     match = same & (rank.unsqueeze(1) == target.unsqueeze(2))
     lead_o = match.to(torch.int64).argmax(2) + 1
     has_lead = active & (n_lane > 1)
-    desired = speed_min + U[:, 7:11] * (speed_max - speed_min)
-    if ood_speed > 0:
-        desired = torch.full_like(desired, ood_speed)
-    stop = (U[:, 11:15] < stop_probability) & active
-    half_ext = half_w + 0.5 * length
+    desired = p.speed_min + U[:, 7:11] * (p.speed_max - p.speed_min)
+    if p.ood_speed > 0:
+        desired = torch.full_like(desired, p.ood_speed)
+    stop = (U[:, 11:15] < p.stop_probability) & active
+    half_ext = half_w + 0.5 * p.length
     full_o = torch.ones_like(u)
     prm_o = torch.stack(
         [
             torch.zeros_like(u),  # thr
-            full_o * ring,  # alt_c
-            torch.where(has_lead, full_o * -length, full_o * inf),  # cpen
+            full_o * p.ring,  # alt_c
+            torch.where(has_lead, full_o * -p.length, full_o * inf),  # cpen
             torch.where(stop, full_o * half_ext, full_o * -inf),  # sp0 (stop line)
-            full_o * -other_max_decel,  # lo
+            full_o * -p.other_max_decel,  # lo
             full_o * inf,  # hi
             full_o * inf,  # jl
         ],
         1,
     )
     # ego parameter table, one row per action: 0 take way, 1 give way, 2..5 follow car 1..4, 6 fallback
-    A = act_lo.shape[0]
+    A = p.act_lo.shape[0]
     B = U.shape[0]
     a_idx = torch.arange(A, device=U.device)
     is_follow = ((a_idx >= 2) & (a_idx <= 5)).unsqueeze(0)
@@ -365,39 +433,23 @@ def sample_episodes(
     ego_tab = torch.stack(
         [
             torch.where(is_follow, -xl_a, 0.0 * full_e),  # thr
-            torch.where(is_follow, length - xl_a, length * full_e),  # alt_c
-            torch.where(is_follow, xl_a - length, inf * full_e),  # cpen
+            torch.where(is_follow, p.length - xl_a, p.length * full_e),  # alt_c
+            torch.where(is_follow, xl_a - p.length, inf * full_e),  # cpen
             torch.where(is_give, sp_give.expand(B, A), -inf * full_e),  # sp0 (start of the intersection)
-            act_lo.unsqueeze(0).expand(B, A),
-            act_hi.unsqueeze(0).expand(B, A),
-            act_jl.unsqueeze(0).expand(B, A),
+            p.act_lo.unsqueeze(0).expand(B, A),
+            p.act_hi.unsqueeze(0).expand(B, A),
+            p.act_jl.unsqueeze(0).expand(B, A),
         ],
         2,
     )
     ego_lead_tab = torch.where(is_follow, a_idx.unsqueeze(0) - 1, torch.zeros_like(a_idx).unsqueeze(0)).expand(B, A)
-    scale = amax ** (1.0 / delta)
+    scale = p.amax ** (1.0 / p.delta)
     pos = torch.cat([pos_e, pos_o], 1)
-    vel = torch.cat([zero1 + ego_speed, desired], 1)
-    inv_v0 = torch.cat([zero1 + scale / ego_v0, scale / desired], 1)
+    vel = torch.cat([zero1 + p.ego_speed, desired], 1)
+    inv_v0 = torch.cat([zero1 + scale / p.ego_v0, scale / desired], 1)
     wait_dt = torch.cat([zero1, stop.to(U.dtype)], 1)
     legal = torch.cat([torch.ones_like(active[:, :2]), active, torch.ones_like(active[:, :1])], 1)
-    return [
-        scenario,
-        n,
-        pos,
-        vel,
-        inv_v0,
-        wait_dt,
-        xl,
-        active,
-        from_top,
-        stop,
-        desired,
-        sp_give,
-        goal_pos,
-        ego_tab,
-        ego_lead_tab.contiguous(),
-        prm_o,
-        lead_o,
-        legal,
-    ]
+    episode = EpisodeParams(
+        ego_tab, ego_lead_tab.contiguous(), prm_o, lead_o, inv_v0, wait_dt, xl, active, goal_pos, legal
+    )
+    return episode, Scenario(scenario, n, pos, vel, from_top, stop, desired, sp_give)

@@ -263,77 +263,71 @@ class IntersectionEnv(EnvBase):
             self.register_buffer("_c_" + k, v, persistent=False)
         self._ring = ring
         self._half_extent = 0.5 * c.lane_width + 0.5 * c.vehicle_length
-        self._step_floats = (
-            c.max_sim_steps,
-            c.sim_dt,
-            ring,
-            c.idm_min_gap,
-            c.idm_accel,
-            1.0 / (2.0 * math.sqrt(c.idm_accel * c.idm_decel)),
-            c.idm_delta,
-            c.stop_duration,
-            c.idm_min_gap + 1.0,  # a stopping vehicle "stands at its line" within s0 + 1 m of it
-            0.5 * (c.vehicle_length + c.vehicle_width),  # boxes at right angles overlap iff both |d| < (L+W)/2
-            (c.sim_dt / c.max_time) / (c.ego_max_jerk * c.sim_dt) ** 2,
-            self._half_extent,
+        # scalar parts of dynamics.StepConstants / SampleParams (the tensor parts are the _c_* buffers)
+        self._step_scalars = dict(
+            max_steps=c.max_sim_steps,
+            dt=c.sim_dt,
+            ring=ring,
+            s0=c.idm_min_gap,
+            amax=c.idm_accel,
+            k_dv=1.0 / (2.0 * math.sqrt(c.idm_accel * c.idm_decel)),
+            delta=c.idm_delta,
+            stop_duration=c.stop_duration,
+            near_stop=c.idm_min_gap + 1.0,  # a stopping vehicle "stands at its line" within s0 + 1 m of it
+            r_coll=0.5 * (c.vehicle_length + c.vehicle_width),  # boxes at right angles overlap iff both |d| < (L+W)/2
+            pen_coef=(c.sim_dt / c.max_time) / (c.ego_max_jerk * c.sim_dt) ** 2,
+            half_extent=self._half_extent,
         )
-        self._sample_args = (
-            c.n_vehicles_min,
-            c.n_vehicles_max,
-            c.lane_width,
-            c.vehicle_length,
-            c.goal_distance,
-            c.ego_start_distance_min,
-            c.ego_start_distance_max,
-            c.other_start_distance_min,
-            c.other_start_distance_max,
-            c.min_spawn_gap,
-            c.other_speed_min,
-            c.other_speed_max,
-            -1.0 if c.ood_speed is None else float(c.ood_speed),
-            c.stop_probability,
-            c.top_probability,
-            c.ego_start_speed,
-            c.ego_desired_speed,
-            ring,
-            c.other_max_decel,
-            c.idm_accel,
-            c.idm_delta,
+        self._sample_scalars = dict(
+            n_min=c.n_vehicles_min,
+            n_max=c.n_vehicles_max,
+            lane_width=c.lane_width,
+            length=c.vehicle_length,
+            goal_distance=c.goal_distance,
+            ego_d_min=c.ego_start_distance_min,
+            ego_d_max=c.ego_start_distance_max,
+            other_d_min=c.other_start_distance_min,
+            other_d_max=c.other_start_distance_max,
+            spawn_gap=c.min_spawn_gap,
+            speed_min=c.other_speed_min,
+            speed_max=c.other_speed_max,
+            ood_speed=-1.0 if c.ood_speed is None else float(c.ood_speed),
+            stop_probability=c.stop_probability,
+            top_probability=c.top_probability,
+            ego_speed=c.ego_start_speed,
+            ego_v0=c.ego_desired_speed,
+            ring=ring,
+            other_max_decel=c.other_max_decel,
+            amax=c.idm_accel,
+            delta=c.idm_delta,
         )
 
-    #: names of the tensors returned by dynamics.sample_episodes, in order (all stored as buffers)
+    def _step_constants(self) -> dynamics.StepConstants:
+        bf = self._buffers
+        return dynamics.StepConstants(
+            bf["_c_col_m"], bf["_c_col_tb"], bf["_c_col_t"], bf["_c_col_wrap"], bf["_c_ego_scale"],
+            bf["_c_slot_scale"], **self._step_scalars,
+        )
+
+    def _sample_params(self) -> dynamics.SampleParams:
+        bf = self._buffers
+        return dynamics.SampleParams(
+            bf["_c_scen_cum"], bf["_c_scen_code"], bf["_c_act_lo"], bf["_c_act_hi"], bf["_c_act_jl"],
+            **self._sample_scalars,
+        )
+
+    #: buffer names of the fields of dynamics.EpisodeParams, in order
     _EPISODE_KEYS = (
-        "scenario_B",
-        "n_vehicles_B",
-        "pos_BV",
-        "vel_BV",
-        "inv_v0_BV",
-        "wait_dt_BV",
-        "xl_BN",
-        "active_BN",
-        "from_top_BN",
-        "stop_BN",
-        "desired_BN",
-        "sp_give_B1",
-        "goal_pos_B1",
-        "ego_tab_BAF",
-        "ego_lead_BA",
-        "prm_o_BFN",
-        "lead_o_BN",
-        "legal_BA",
+        "ego_tab_BAF", "ego_lead_BA", "prm_o_BFN", "lead_o_BN", "inv_v0_BV", "wait_dt_BV", "xl_BN",
+        "active_BN", "goal_pos_B1", "legal_BA",
     )
-    #: names of the tensors updated by dynamics.decision_step, in order
-    _STEP_KEYS = (
-        "pos_BV",
-        "vel_BV",
-        "acc_BV",
-        "wait_BV",
-        "reward_B1",
-        "collision_B1",
-        "goal_B1",
-        "terminated_B1",
-        "truncated_B1",
-        "done_B1",
+    #: buffer names of the fields of dynamics.Scenario, in order
+    _SCENARIO_KEYS = (
+        "scenario_B", "n_vehicles_B", "pos_BV", "vel_BV", "from_top_BN", "stop_BN", "desired_BN", "sp_give_B1",
+    )
+    #: buffer names of the fields of dynamics.State, in order
+    _STATE_KEYS = (
+        "pos_BV", "vel_BV", "acc_BV", "wait_BV", "collision_B1", "goal_B1", "terminated_B1", "truncated_B1",
         "sim_steps_B",
     )
 
@@ -572,16 +566,9 @@ class IntersectionEnv(EnvBase):
             U = torch.rand(nb, _N_UNIFORMS, generator=self._generator, device=self.device)
         else:
             U = torch.cat([torch.rand(n, _N_UNIFORMS, generator=g, device=self.device) for g in self._generators])
-        episode = self._sample_fn(
-            U,
-            bf["_c_scen_cum"],
-            bf["_c_scen_code"],
-            bf["_c_act_lo"],
-            bf["_c_act_hi"],
-            bf["_c_act_jl"],
-            *self._sample_args,
-        )
+        episode, scenario = self._sample_fn(U, self._sample_params())
         new = dict(zip(self._EPISODE_KEYS, episode))
+        new.update(zip(self._SCENARIO_KEYS, scenario))
         for k in ("acc_BV", "wait_BV", "sim_steps_B", "decisions_B", "reward_B1", "collision_B1", "goal_B1",
                   "terminated_B1", "truncated_B1", "done_B1"):
             new[k] = torch.zeros_like(bf[k])
@@ -622,42 +609,22 @@ class IntersectionEnv(EnvBase):
         n_sub_B = None
         if min(subs) != n_sub:  # seed groups at different phases: per-row step counts
             n_sub_B = torch.tensor(subs, dtype=torch.int64, device=self.device).repeat_interleave(self._group_rows)
-        new, obs, viol = self._step_fn(
-            bf["pos_BV"],
-            bf["vel_BV"],
-            bf["acc_BV"],
-            bf["wait_BV"],
+        res = self._step_fn(
+            dynamics.State(*(bf[k] for k in self._STATE_KEYS)),
             a,
-            bf["legal_BA"],
-            bf["terminated_B1"],
-            bf["truncated_B1"],
-            bf["collision_B1"],
-            bf["goal_B1"],
-            bf["sim_steps_B"],
-            bf["ego_tab_BAF"],
-            bf["ego_lead_BA"],
-            bf["prm_o_BFN"],
-            bf["lead_o_BN"],
-            bf["inv_v0_BV"],
-            bf["wait_dt_BV"],
-            bf["xl_BN"],
-            bf["active_BN"],
-            bf["goal_pos_B1"],
-            bf["_c_col_m"],
-            bf["_c_col_tb"],
-            bf["_c_col_t"],
-            bf["_c_col_wrap"],
-            bf["_c_ego_scale"],
-            bf["_c_slot_scale"],
+            dynamics.EpisodeParams(*(bf[k] for k in self._EPISODE_KEYS)),
+            self._step_constants(),
             n_sub,
             n_sub_B,
-            *self._step_floats,
         )
+        viol, obs = res.violation, res.observation
         if self.config.check_actions and bool(viol.any()):
             raise ValueError(self._describe_violation(a, viol))
         self._phases = [p + 1 for p in self._phases]
         bf["decisions_B"] = bf["decisions_B"] + (~bf["done_B1"]).squeeze(1)
-        bf.update(zip(self._STEP_KEYS, new))
+        bf.update(zip(self._STATE_KEYS, res.state))
+        bf["reward_B1"] = res.reward
+        bf["done_B1"] = res.done
         return self._outputs(obs, True)
 
     def _describe_violation(self, a: torch.Tensor, viol: torch.Tensor) -> str:
