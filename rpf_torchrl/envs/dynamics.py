@@ -227,27 +227,34 @@ def idm_acceleration(
     cpen: Tensor,
     sp0: Tensor,
     inv_v0: Tensor,
-    c: StepConstants,
+    col_m: Tensor,
+    col_tb: Tensor,
+    col_t: Tensor,
+    inf_t: Tensor,
+    amax: float,
+    delta: float,
     s0s: float,
     k_s: float,
 ) -> Tensor:
     """IDM acceleration ``[B, V]`` towards the nearer of the moving leader and the standing obstacle.
 
-    ``s0s`` = s0·√a_max and ``k_s`` = k_dv·√a_max (a_max folded in: a = a_max − (v a_max^(1/δ)/v0)^δ − (√a_max s*/s)²).
+    ``col_*`` as in :class:`StepConstants`; ``inf_t`` a ``[B, V]`` tensor of +inf (made once per
+    decision); ``s0s`` = s0·√a_max and ``k_s`` = k_dv·√a_max (a_max folded in:
+    a = a_max − (v a_max^(1/δ)/v0)^δ − (√a_max s*/s)²).
     """
     # moving leader: gap to the vehicle ahead (ring) or to the projected car j (ego)
     raw = p - p.gather(1, lead)
     lv = v.gather(1, lead)
-    alt = torch.addcmul(torch.addcmul(alt_c, raw, c.col_m), c.col_tb, v)
+    alt = torch.addcmul(torch.addcmul(alt_c, raw, col_m), col_tb, v)
     gd = (torch.where(raw < thr, alt, raw) + cpen).clamp_min(1e-3)
     # standing obstacle (intersection start for give way / fallback, stop line), if ahead
     gs = p - sp0
-    gs = torch.where(gs > 0, gs, torch.full_like(gs, float("inf")))
+    gs = torch.where(gs > 0, gs, inf_t)
     to_obstacle = gs < gd
     gap = torch.where(to_obstacle, gs, gd)
     dv = torch.where(to_obstacle, v, v - lv)
-    ss = (v * torch.add(c.col_t, dv, alpha=k_s)).clamp_min(0.0) + s0s
-    return (c.amax - (v * inv_v0).pow(c.delta)) - (ss / gap).square()
+    ss = (v * torch.add(col_t, dv, alpha=k_s)).clamp_min(0.0) + s0s
+    return (amax - (v * inv_v0).pow(delta)) - (ss / gap).square()
 
 
 def events(
@@ -293,13 +300,17 @@ def decision_step(
     c: StepConstants,
     n_sub: int,
     n_sub_B: Optional[Tensor] = None,
-) -> StepResult:
+) -> Tuple[List[Tensor], Tensor, Tensor, Tensor, Tensor]:
     """Simulate one decision (``n_sub`` simulation steps of ``c.dt``) for every row.
 
     Shapes: ``B`` rows, ``V = 5`` columns, ``N = 4`` slots, ``A = 7`` actions, ``F = 7`` params.
     ``action`` ``[B]`` int64 decisions (0..6). Rows already done are not simulated (state returned
     unchanged, reward 0). ``n_sub_B`` ``[B]`` (optional): per-row step counts ``<= n_sub`` (seed
     groups at different phases of the schedule).
+
+    Returns the fields of a :class:`StepResult`, as a plain tuple ``(state fields in State order
+    (a list), reward, done, observation, violation)``: a NamedTuple returned by TorchScript builds a
+    new Python class on every call (slow); ``StepResult(State(*r[0]), *r[1:])`` names them.
     """
     B = state.pos.shape[0]
     V = state.pos.shape[1]
@@ -316,12 +327,14 @@ def decision_step(
     acc_l: List[Tensor] = [state.acc]
     da_l: List[Tensor] = []
     p, v, a = state.pos, state.vel, state.acc
+    inv_v0, col_m, col_tb, col_t, amax, delta, dt = ep.inv_v0, c.col_m, c.col_tb, c.col_t, c.amax, c.delta, c.dt
+    inf_t = torch.full_like(p, float("inf"))
     for _ in range(n_sub):
-        a_idm = idm_acceleration(p, v, lead, thr, alt_c, cpen, sp0, ep.inv_v0, c, s0s, k_s)
+        a_idm = idm_acceleration(p, v, lead, thr, alt_c, cpen, sp0, inv_v0, col_m, col_tb, col_t, inf_t, amax, delta, s0s, k_s)
         # acceleration and jerk limits (only the ego has finite jerk limits)
         da = (torch.clamp(a_idm, lo, hi) - a).clamp(njl, jl)
         a = a + da
-        v_new = torch.add(v, a, alpha=c.dt).clamp_min(0.0)
+        v_new = torch.add(v, a, alpha=dt).clamp_min(0.0)
         p = torch.sub(p, v + v_new, alpha=half_dt)
         v = v_new
         pos_l.append(p)
@@ -355,11 +368,11 @@ def decision_step(
     term_new = state.terminated | ended
     trunc_new = state.truncated | (live & ~ended & (sim_new.unsqueeze(1) >= c.max_steps))
     obs = build_observation(pos_f, vel_f, acc_f, ep.xl, ep.active, ep.goal_pos, c.half_extent, c.ego_scale, c.slot_scale)
-    new = State(pos_f, vel_f, acc_f, wait_f, state.collision | coll, state.goal_reached | goal, term_new, trunc_new, sim_new)
-    return StepResult(new, reward, term_new | trunc_new, obs, violation)
+    new = [pos_f, vel_f, acc_f, wait_f, state.collision | coll, state.goal_reached | goal, term_new, trunc_new, sim_new]
+    return new, reward, term_new | trunc_new, obs, violation
 
 
-def sample_episodes(U: Tensor, p: SampleParams) -> Tuple[EpisodeParams, Scenario]:
+def sample_episodes(U: Tensor, p: SampleParams) -> Tuple[List[Tensor], List[Tensor]]:
     """Draw new episodes from uniforms ``U`` ``[B, 19]`` (all 19 columns always used, in order).
 
     Column use: 0 scenario, 1 number of vehicles N, 2 ego start distance, 3..6 slot start
@@ -371,6 +384,9 @@ def sample_episodes(U: Tensor, p: SampleParams) -> Tuple[EpisodeParams, Scenario
     start positions are uniform over the configurations in [other_d_min, other_d_max] whose
     centres are at least ``spawn_gap`` apart (sorted-uniform trick), so vehicles never spawn
     overlapping and a slot's position does not depend on its index.
+
+    Returns ``(episode, scenario)``: the fields of :class:`EpisodeParams` and of :class:`Scenario`,
+    in order, as lists (see :func:`decision_step` on NamedTuples returned by TorchScript).
     """
     NV = 4
     inf = float("inf")
@@ -449,7 +465,5 @@ def sample_episodes(U: Tensor, p: SampleParams) -> Tuple[EpisodeParams, Scenario
     inv_v0 = torch.cat([zero1 + scale / p.ego_v0, scale / desired], 1)
     wait_dt = torch.cat([zero1, stop.to(U.dtype)], 1)
     legal = torch.cat([torch.ones_like(active[:, :2]), active, torch.ones_like(active[:, :1])], 1)
-    episode = EpisodeParams(
-        ego_tab, ego_lead_tab.contiguous(), prm_o, lead_o, inv_v0, wait_dt, xl, active, goal_pos, legal
-    )
-    return episode, Scenario(scenario, n, pos, vel, from_top, stop, desired, sp_give)
+    episode = [ego_tab, ego_lead_tab.contiguous(), prm_o, lead_o, inv_v0, wait_dt, xl, active, goal_pos, legal]
+    return episode, [scenario, n, pos, vel, from_top, stop, desired, sp_give]

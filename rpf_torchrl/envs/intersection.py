@@ -304,10 +304,13 @@ class IntersectionEnv(EnvBase):
 
     def _step_constants(self) -> dynamics.StepConstants:
         bf = self._buffers
-        return dynamics.StepConstants(
-            bf["_c_col_m"], bf["_c_col_tb"], bf["_c_col_t"], bf["_c_col_wrap"], bf["_c_ego_scale"],
-            bf["_c_slot_scale"], **self._step_scalars,
-        )
+        c = self.__dict__.get("_cached_step_constants")
+        if c is None or c.col_m is not bf["_c_col_m"]:  # built once (again after .to())
+            c = self.__dict__["_cached_step_constants"] = dynamics.StepConstants(
+                bf["_c_col_m"], bf["_c_col_tb"], bf["_c_col_t"], bf["_c_col_wrap"], bf["_c_ego_scale"],
+                bf["_c_slot_scale"], **self._step_scalars,
+            )
+        return c
 
     def _sample_params(self) -> dynamics.SampleParams:
         bf = self._buffers
@@ -617,6 +620,7 @@ class IntersectionEnv(EnvBase):
             n_sub,
             n_sub_B,
         )
+        res = dynamics.StepResult(dynamics.State(*res[0]), *res[1:])
         viol, obs = res.violation, res.observation
         if self.config.check_actions and bool(viol.any()):
             raise ValueError(self._describe_violation(a, viol))
