@@ -329,18 +329,25 @@ def decision_step(
     p, v, a = state.pos, state.vel, state.acc
     inv_v0, col_m, col_tb, col_t, amax, delta, dt = ep.inv_v0, c.col_m, c.col_tb, c.col_t, c.amax, c.delta, c.dt
     inf_t = torch.full_like(p, float("inf"))
+    zero_t = torch.zeros_like(p)
     for _ in range(n_sub):
         a_idm = idm_acceleration(p, v, lead, thr, alt_c, cpen, sp0, inv_v0, col_m, col_tb, col_t, inf_t, amax, delta, s0s, k_s)
-        # acceleration and jerk limits (only the ego has finite jerk limits)
+        # acceleration and jerk limits (only the ego has finite jerk limits), relative to the
+        # acceleration realised at the previous step
         da = (torch.clamp(a_idm, lo, hi) - a).clamp(njl, jl)
-        a = a + da
-        v_new = torch.add(v, a, alpha=dt).clamp_min(0.0)
+        a_cmd = a + da
+        v_raw = torch.add(v, a_cmd, alpha=dt)
+        v_new = v_raw.clamp_min(0.0)
+        # a vehicle that comes to / stays at rest realises no negative acceleration: its acceleration
+        # is 0 (a braking command holds it), and the step's change is not charged as jerk
+        at_rest = v_raw <= 0.0
+        a = torch.where(at_rest, zero_t, a_cmd)
         p = torch.sub(p, v + v_new, alpha=half_dt)
         v = v_new
         pos_l.append(p)
         vel_l.append(v)
         acc_l.append(a)
-        da_l.append(da)
+        da_l.append(torch.where(at_rest, zero_t, da))
 
     P = torch.stack(pos_l, 1)  # [B, S+1, V]; index 0 = state before the step
     coll, goal, before, k = events(P, ep, c, live, n_sub, n_sub_B)

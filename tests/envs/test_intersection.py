@@ -143,7 +143,10 @@ def test_jerk_and_acceleration_limits(random_legal, gen):
         a = env.acc_BV[:, 0]
         fresh = env.sim_steps_B == 0
         assert (a.abs() <= 5.0 + 1e-5).all()
-        da = (a - a_prev).abs()[~fresh]
+        # the jerk limit holds for the realised acceleration, except the jolt of coming to rest
+        at_rest = env.vel_BV[:, 0] == 0
+        assert (a[at_rest] == 0).all()
+        da = (a - a_prev).abs()[~fresh & ~at_rest]
         assert (da <= 5.0 * 0.04 + 1e-5).all(), da.max()
         a_prev = a.clone()
 
