@@ -71,6 +71,10 @@ class IntersectionConfig:
     fallback_max_accel: float = 10.0  # paper: a_safe = give way, a_max = 10 m/s², no jerk limit
     fallback_max_decel: float = 10.0  # our choice: the fallback's braking limit equals its a_max
     follow_behind_time_gap: float = 0.5  # paper: 'follow car j' target when car j is behind the ego (0.5 s)
+    # our choice (paper silent): once the ego's front has passed the stop point (the start of the
+    # intersection), give way and the fallback drive on like take way ('drive_on'), or brake to a stop
+    # where the ego is, inside the intersection ('brake'); README, Assumptions, has the evidence
+    give_way_past_stop: str = "drive_on"
 
     # ---- other vehicles (paper Table I) ----------------------------------------------------
     n_vehicles_min: int = 1  # paper: N ∈ {1,2,3,4}, uniform (n_vehicles_min=0 gives empty roads, for tests)
@@ -192,6 +196,8 @@ class IntersectionConfig:
             fail("road_after", "is too small: road_before+road_after must hold n_vehicles_max*min_spawn_gap")
         if self.ood_speed is not None and not (math.isfinite(self.ood_speed) and self.ood_speed > 0):
             fail("ood_speed", "must be None or a finite speed > 0 (m/s)")
+        if self.give_way_past_stop not in ("drive_on", "brake"):
+            fail("give_way_past_stop", "must be one of ['drive_on', 'brake']")
         if self.backend not in ("eager", "jit", "compile"):
             fail("backend", "must be one of ['eager', 'jit', 'compile']")
 

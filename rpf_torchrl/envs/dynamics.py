@@ -28,8 +28,15 @@ nearer of two obstacles:
 * a *standing obstacle* at position ``sp0``: for the ego under 'give way' and the fallback the
   start of the intersection (front bumper at the near edge of the first crossing lane); for
   stopping vehicles their stop line (front bumper at the ego lane's edge) until they have
-  stood there ``stop_duration`` s. An obstacle already passed is ignored (an ego that has
-  entered the intersection drives on: give way then behaves like take way).
+  stood there ``stop_duration`` s. An obstacle already passed is ignored (``give_way_past_stop=
+  'drive_on'``, the default: an ego that has entered the intersection drives on, give way then
+  behaves like take way), or, for the ego under ``'brake'``, stays as a gap of 1e-3 m (it brakes
+  as hard as its action allows, to a stop inside the intersection).
+
+A vehicle at rest realises no negative acceleration: when a step's speed would fall below 0,
+the speed is 0 and the acceleration state 0 (a braking command holds it), and that step's
+acceleration change is not charged as jerk. The jerk limit acts on the change from the
+acceleration realised at the previous step.
 
 Per-decision parameters ``prm`` (``[B, 7, V]``; the ego column is taken from a per-episode
 table indexed by the action): 0 ``thr`` (raw leader distance below which the leader counts as
@@ -72,6 +79,7 @@ class StepConstants(NamedTuple):
     col_tb: Tensor  # [V] 'behind' time gap (ego: follow_behind_time_gap; others 0)
     col_t: Tensor  # [V] IDM time gap × √a_max
     col_wrap: Tensor  # [V] re-entry threshold (−inf for the ego)
+    col_passed: Tensor  # [V] gap to a standing obstacle already passed (+inf: ignored; ego 1e-3 under 'brake')
     ego_scale: Tensor  # [3] observation scales of the ego features
     slot_scale: Tensor  # [6] observation scales of a slot's features
     max_steps: int  # simulation steps before the timeout
@@ -230,7 +238,7 @@ def idm_acceleration(
     col_m: Tensor,
     col_tb: Tensor,
     col_t: Tensor,
-    inf_t: Tensor,
+    passed_t: Tensor,
     amax: float,
     delta: float,
     s0s: float,
@@ -238,8 +246,8 @@ def idm_acceleration(
 ) -> Tensor:
     """IDM acceleration ``[B, V]`` towards the nearer of the moving leader and the standing obstacle.
 
-    ``col_*`` as in :class:`StepConstants`; ``inf_t`` a ``[B, V]`` tensor of +inf (made once per
-    decision); ``s0s`` = s0·√a_max and ``k_s`` = k_dv·√a_max (a_max folded in:
+    ``col_*`` as in :class:`StepConstants`; ``passed_t`` ``[B, V]`` the gap used for a standing
+    obstacle already passed (``col_passed`` expanded once per decision); ``s0s`` = s0·√a_max and ``k_s`` = k_dv·√a_max (a_max folded in:
     a = a_max − (v a_max^(1/δ)/v0)^δ − (√a_max s*/s)²).
     """
     # moving leader: gap to the vehicle ahead (ring) or to the projected car j (ego)
@@ -249,7 +257,7 @@ def idm_acceleration(
     gd = (torch.where(raw < thr, alt, raw) + cpen).clamp_min(1e-3)
     # standing obstacle (intersection start for give way / fallback, stop line), if ahead
     gs = p - sp0
-    gs = torch.where(gs > 0, gs, inf_t)
+    gs = torch.where(gs > 0, gs, passed_t)
     to_obstacle = gs < gd
     gap = torch.where(to_obstacle, gs, gd)
     dv = torch.where(to_obstacle, v, v - lv)
@@ -328,10 +336,10 @@ def decision_step(
     da_l: List[Tensor] = []
     p, v, a = state.pos, state.vel, state.acc
     inv_v0, col_m, col_tb, col_t, amax, delta, dt = ep.inv_v0, c.col_m, c.col_tb, c.col_t, c.amax, c.delta, c.dt
-    inf_t = torch.full_like(p, float("inf"))
+    passed_t = c.col_passed.expand(B, V)
     zero_t = torch.zeros_like(p)
     for _ in range(n_sub):
-        a_idm = idm_acceleration(p, v, lead, thr, alt_c, cpen, sp0, inv_v0, col_m, col_tb, col_t, inf_t, amax, delta, s0s, k_s)
+        a_idm = idm_acceleration(p, v, lead, thr, alt_c, cpen, sp0, inv_v0, col_m, col_tb, col_t, passed_t, amax, delta, s0s, k_s)
         # acceleration and jerk limits (only the ego has finite jerk limits), relative to the
         # acceleration realised at the previous step
         da = (torch.clamp(a_idm, lo, hi) - a).clamp(njl, jl)

@@ -248,6 +248,10 @@ class IntersectionEnv(EnvBase):
             "col_t": torch.tensor([c.ego_time_gap] + [c.other_time_gap] * MAX_VEHICLES, **f32)
             * math.sqrt(c.idm_accel),
             "col_wrap": torch.tensor([-inf] + [-c.road_after] * MAX_VEHICLES, **f32),
+            # gap to a standing obstacle already passed: ignored (+inf), or ~0 for the ego under 'brake'
+            "col_passed": torch.tensor(
+                [1e-3 if c.give_way_past_stop == "brake" else inf] + [inf] * MAX_VEHICLES, **f32
+            ),
             "act_lo": torch.tensor([-c.ego_max_decel] * N_ACTIONS + [-c.fallback_max_decel], **f32),
             "act_hi": torch.tensor([c.ego_max_accel] * N_ACTIONS + [c.fallback_max_accel], **f32),
             "act_jl": torch.tensor([c.ego_max_jerk * c.sim_dt] * N_ACTIONS + [inf], **f32),
@@ -307,8 +311,8 @@ class IntersectionEnv(EnvBase):
         c = self.__dict__.get("_cached_step_constants")
         if c is None or c.col_m is not bf["_c_col_m"]:  # built once (again after .to())
             c = self.__dict__["_cached_step_constants"] = dynamics.StepConstants(
-                bf["_c_col_m"], bf["_c_col_tb"], bf["_c_col_t"], bf["_c_col_wrap"], bf["_c_ego_scale"],
-                bf["_c_slot_scale"], **self._step_scalars,
+                bf["_c_col_m"], bf["_c_col_tb"], bf["_c_col_t"], bf["_c_col_wrap"], bf["_c_col_passed"],
+                bf["_c_ego_scale"], bf["_c_slot_scale"], **self._step_scalars,
             )
         return c
 

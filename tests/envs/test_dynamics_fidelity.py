@@ -68,3 +68,70 @@ def test_other_vehicles_at_rest_have_zero_acceleration():
         slots = td["observation"][:, 3:].reshape(16, 4, 6)
         assert (slots[..., 5][rest & env.active_BN] == 0).all()  # a_o of a standing vehicle
     assert seen > 0
+
+
+# ---------------------------------------------------------------- item 3: follow car j (documented, as the paper's text)
+def _follow_env(set_state, ego_pc, car_pc, v_e=10.0, v_o=10.0, a_e=0.0):
+    env = IntersectionEnv(
+        seed=0, n_vehicles_min=1, n_vehicles_max=1, scenarios=["single"], scenario_weights=[1.0],
+        stop_probability=0.0, other_speed_min=v_o, other_speed_max=v_o, substep_schedule=[1],
+    )
+    td = env.reset()
+    set_state(env, pos=[ego_pc, car_pc, 50, 50, 50], vel=[v_e, v_o, 0, 0, 0], acc=[a_e, 0, 0, 0, 0])
+    return env, td
+
+
+def _idm(v, s, dv, v0=15.0, a=2.0, b=3.0, s0=2.0, T=1.0):
+    s_star = s0 + max(0.0, v * T + v * dv / (2 * (a * b) ** 0.5))
+    return a * (1 - (v / v0) ** 4 - (s_star / s) ** 2)
+
+
+@pytest.mark.parametrize("ahead, brakes_fully", [(1.0, True), (4.0, True), (40.0, False)])
+def test_follow_car_j_ahead_is_a_leader_a_vehicle_length_ahead(set_state, ahead, brakes_fully):
+    """Car j closer to its crossing than the ego by ``ahead``: the IDM gap is p^c_e - p^c_o - L, so just after
+    car j draws level (ahead < L) the ego brakes as hard as follow car j allows (documented choice)."""
+    expected = max(-5.0, min(5.0, _idm(10.0, max(ahead - 4.5, 1e-3), 0.0)))
+    env, td = _follow_env(set_state, 40.0, 40.0 - ahead, a_e=expected)  # at its target: no jerk limit acts
+    td["action"] = torch.tensor(2)
+    env.step(td)
+    a = float(env.acc_BV[0, 0])
+    assert a == pytest.approx(expected, abs=1e-4)
+    assert (a == -5.0) is brakes_fully
+
+
+def test_follow_car_j_behind_uses_a_half_second_virtual_leader(set_state):
+    """Car j farther from its crossing than the ego: virtual leader 0.5 s x v_e ahead at v_o (paper Sect. III-B)."""
+    v_e, v_o = 8.0, 11.0
+    expected = _idm(v_e, 0.5 * v_e, v_e - v_o)
+    env, td = _follow_env(set_state, 30.0, 45.0, v_e=v_e, v_o=v_o, a_e=max(-5.0, expected))
+    td["action"] = torch.tensor(2)
+    env.step(td)
+    assert float(env.acc_BV[0, 0]) == pytest.approx(max(-5.0, expected), abs=1e-4)
+
+
+# ---------------------------------------------------------------- item 4: give way / fallback past the stop point
+@pytest.mark.parametrize("action", [GIVE, FALLBACK_ACTION])
+@pytest.mark.parametrize("rule", ["drive_on", "brake"])
+def test_give_way_past_the_stop_point(set_state, action, rule):
+    """Front already past the start of the intersection: 'drive_on' (default) goes through like take way,
+    'brake' stops inside the intersection."""
+    env = IntersectionEnv(seed=0, n_vehicles_min=0, n_vehicles_max=0, scenarios=["single"],
+                          scenario_weights=[1.0], give_way_past_stop=rule)
+    td = env.reset()
+    sp = float(env.sp_give_B1[0, 0])
+    set_state(env, pos=[sp - 0.5, 50, 50, 50, 50], vel=[6.0, 0, 0, 0, 0], acc=[0, 0, 0, 0, 0])
+    for _ in range(20):
+        td["action"] = torch.tensor(action)
+        td = env.step(td)["next"].clone()
+        if td["done"]:
+            break
+    if rule == "drive_on":
+        assert bool(td["goal_reached"])
+    else:
+        assert not bool(td["done"]) and float(env.vel_BV[0, 0]) == 0.0
+        assert float(env.pos_BV[0, 0]) < sp  # it stands inside the intersection
+
+
+def test_give_way_past_stop_is_validated():
+    with pytest.raises(ValueError, match="give_way_past_stop"):
+        IntersectionEnv(give_way_past_stop="stop")
