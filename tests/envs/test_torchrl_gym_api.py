@@ -251,10 +251,11 @@ def test_sb3_contrib_maskable_ppo_reads_action_masks():
     sb3c = pytest.importorskip("sb3_contrib")
     from sb3_contrib.common.maskable.utils import get_action_masks
 
-    env = gym.make(E.GYM_ID, n_vehicles_min=1, n_vehicles_max=1).unwrapped
+    env = gym.make(E.GYM_ID, n_vehicles_min=1, n_vehicles_max=1)
     env.reset(seed=0)
-    assert get_action_masks(env).tolist() == env.action_masks().tolist()
-    assert sb3c is not None
+    assert get_action_masks(env).tolist() == env.unwrapped.action_masks().tolist()
+    model = sb3c.MaskablePPO("MultiInputPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0)
+    model.learn(128)  # would raise on a masked action (the env's default illegal_action="raise")
 
 
 def test_sb3_dqn_runs_with_the_fallback_option():
