@@ -286,8 +286,9 @@ class Trainer:
         optim = self.optim.state_dict()
         optim["state"] = {p: slice_members(st, i, K) for p, st in optim["state"].items()}
         env_state = _rows(self.env.base_env.state_dict(), i * n, (i + 1) * n)
-        extra = env_state.pop("_extra_state")
-        env_state["_extra_state"] = {**extra, "rng_state": [extra["rng_state"][i]]}
+        extra = env_state.pop("_extra_state")  # one generator and decision phase per seed
+        rng, phase = extra["rng_states"][i], extra["phases"][i]
+        env_state["_extra_state"] = {**extra, "rng_state": rng, "rng_states": [rng], "phase": phase, "phases": [phase]}
         state = {
             "net": slice_members(self.net.state_dict(), i, K),
             "loss": slice_members(self.loss.state_dict(), i, K),
@@ -320,8 +321,9 @@ class Trainer:
         self.optim.load_state_dict(optim)
         self.updater.counter = states[0]["updater_counter"]
         env_state = _cat([s["env"] for s in states])
-        env_state["_extra_state"] = {**states[0]["env"]["_extra_state"],
-                                     "rng_state": [s["env"]["_extra_state"]["rng_state"][0] for s in states]}
+        extras = [s["env"]["_extra_state"] for s in states]
+        env_state["_extra_state"] = {**extras[0], "rng_states": [e["rng_states"][0] for e in extras],
+                                     "phases": [e["phases"][0] for e in extras]}
         self.env.base_env.load_state_dict(env_state)
         self.collector._carrier.update(torch.cat([s["carrier"] for s in states]))
         member = self._member_sampler()

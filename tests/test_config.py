@@ -51,7 +51,7 @@ def test_paper_preset_and_debug_training():
         ("agent.gamma=1.5", "agent.gamma"),
         ("agent.name=ppo", "agent.name"),
         ("training.learning_starts=-1", "training.learning_starts"),
-        ("training.checkpoint_interval=7", "training.checkpoint_interval"),
+        ("training.checkpoint_interval=0", "training.checkpoint_interval"),
         ("evaluation.num_episodes=0", "evaluation.num_episodes"),
         ("logger.backend=wandb", "logger.backend"),
     ],

@@ -250,6 +250,7 @@ class EnsembleDQNLoss(LossModule):
     def _masked_argmax(q: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         if mask is None:
             return q.argmax(-1, keepdim=True)
+        mask = mask[..., : q.shape[-1]]  # the learned actions' columns (an env mask may add the fallback)
         # a row without any available action falls back to all actions (terminal s' only)
         mask = mask | ~mask.any(-1, keepdim=True)
         return torch.where(mask, q, torch.finfo(q.dtype).min).argmax(-1, keepdim=True)
