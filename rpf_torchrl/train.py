@@ -21,6 +21,7 @@ and a run killed after a checkpoint and resumed ends with the same metrics as on
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import os
 import random
@@ -52,6 +53,8 @@ from rpf_torchrl.modules import (
     make_thompson_actor,
 )
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
+
+log = logging.getLogger(__name__)
 
 #: What the replay buffer stores of each transition (the actors' Q-values and c_v are not kept).
 REPLAY_KEYS = (
@@ -354,6 +357,8 @@ class Trainer:
     def run(self) -> dict[str, Any]:
         tcfg, ecfg = self.cfg.training, self.cfg.evaluation
         resumed = tcfg.resume and self.load_checkpoint()
+        if resumed:  # under Hydra this line lands in the run folder's <job name>.log (train.log)
+            log.info("resumed from the checkpoint at step %d of %d", self.steps, tcfg.total_steps)
         self.logger = self._make_logger(getattr(self, "_logger_state", None) if resumed else None)
         if self.logger is not None and not resumed:
             self.logger.log_hparams(OmegaConf.create(asdict(self.cfg)))
