@@ -335,3 +335,40 @@ def test_ray_sweep_on_an_existing_cluster(ray_installed, uninterrupted, no_ray_l
     for run in RUNS:
         assert resumed_at(sweep_dir / run) == [600]
         assert (sweep_dir / run / "metrics.csv").read_bytes() == uninterrupted[run]
+
+
+# ------------------------------------------------------------------------------------------------- Slurm
+
+
+def test_slurm_launcher_config_asks_sbatch_for_what_the_readme_says(tmp_path):
+    """``hydra/launcher=slurm`` all the way to the sbatch script, with a stand-in ``sbatch`` that keeps it.
+
+    No Slurm here, so the stand-in (with an ``srun`` that only exists) refuses the job after saving its script; the script shows what a real
+    cluster would get: the partition, the time limit, one CPU per torch thread, the memory, the
+    preemption/timeout signal submitit handles, --requeue, and one array task per run of the sweep.
+    """
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    script = tmp_path / "job.sh"
+    (bin_dir / "sbatch").write_text(f'#!/bin/sh\ncp "$1" {script}\necho "no Slurm here" >&2\nexit 1\n')
+    (bin_dir / "srun").write_text("#!/bin/sh\nexit 1\n")  # submitit looks for srun before it submits
+    for tool in ("sbatch", "srun"):
+        (bin_dir / tool).chmod(0o755)
+    env = _env()
+    env["PATH"] = f"{bin_dir}{os.pathsep}{env['PATH']}"
+    sweep_dir = tmp_path / "multirun"
+    proc = subprocess.run([sys.executable, *SWEEP, f"hydra.sweep.dir={sweep_dir}", "hydra/launcher=slurm",
+                           "hydra.launcher.partition=rl"], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode != 0 and "no Slurm here" in proc.stdout + proc.stderr
+    sbatch = {line for line in script.read_text().splitlines() if line.startswith("#SBATCH")}
+    for flag in ("--partition=rl", "--time=720", "--cpus-per-task=1", "--mem=8GB", "--signal=USR2@120",
+                 "--requeue", f"--array=0-{len(SEEDS) - 1}%{len(SEEDS)}", "--ntasks-per-node=1", "--nodes=1"):
+        assert f"#SBATCH {flag}" in sbatch, (flag, sorted(sbatch))
+    assert any(line.startswith(f"#SBATCH --output={sweep_dir}/.submitit/") for line in sbatch)
+    # one CPU per torch thread: raising training.num_threads raises cpus_per_task with it
+    proc = subprocess.run([sys.executable, *SWEEP, f"hydra.sweep.dir={sweep_dir}", "hydra/launcher=slurm",
+                           "training.num_threads=4"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert "#SBATCH --cpus-per-task=4" in script.read_text().splitlines()
+    assert not any(line.startswith("#SBATCH --partition") for line in script.read_text().splitlines())
