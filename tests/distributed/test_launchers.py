@@ -41,8 +41,13 @@ SUBMITIT = ["hydra/launcher=submitit_local", "hydra.launcher.timeout_min=30"]
 
 
 def ray_local(num_cpus: int = 2) -> list[str]:
-    """A local Ray cluster started by the launcher itself: small, no dashboard, 1 CPU per job."""
-    return ["hydra/launcher=ray", f"+hydra.launcher.ray.init.num_cpus={num_cpus}",
+    """A local Ray cluster started by the launcher itself: small, no dashboard, 1 CPU per job.
+
+    ``address=local``: a private cluster even where ``ray start`` ran on this machine (with no address,
+    ``ray.init`` joins the cluster named in /tmp/ray/ray_current_cluster, and then refuses ``num_cpus``).
+    """
+    return ["hydra/launcher=ray", "hydra.launcher.ray.init.address=local",
+            f"+hydra.launcher.ray.init.num_cpus={num_cpus}",
             "+hydra.launcher.ray.init.include_dashboard=false", "+hydra.launcher.ray.remote.num_cpus=1"]
 
 
@@ -205,7 +210,8 @@ def test_submitit_local_job_killed_mid_run_resumes_when_the_sweep_is_launched_ag
     sweep_dir = tmp_path / "multirun"
     driver = _start_and_wait_for_a_checkpoint(sweep_dir, *SUBMITIT)
     try:
-        os.kill(_submitit_task(sweep_dir, SEEDS[0]), signal.SIGKILL)  # the job of seed 0 dies (OOM killer, node loss)
+        # the job of seed 0 dies (OOM killer, node loss)
+        os.kill(_submitit_task(sweep_dir, SEEDS[0]), signal.SIGKILL)
         assert driver.wait(timeout=300) != 0  # the sweep reports the lost job ...
     finally:
         if driver.poll() is None:
@@ -273,7 +279,8 @@ def test_ray_sweep_on_a_local_cluster_stops_and_resumes(ray_installed, uninterru
         assert (sweep_dir / run / "metrics.csv").read_bytes() == uninterrupted[run]  # same numbers as submitit
 
 
-def test_ray_job_whose_worker_is_killed_is_retried_and_resumes(ray_installed, uninterrupted, no_ray_left, tmp_path):
+def test_ray_job_whose_worker_is_killed_is_retried_and_resumes(ray_installed, uninterrupted, no_ray_left,
+                                                                tmp_path):
     """A Ray worker killed mid-run: Ray runs the task again (``max_retries``), which resumes from the checkpoint.
 
     One CPU for the whole cluster, so the jobs run one after the other and the one running when the
@@ -312,9 +319,11 @@ def test_ray_sweep_on_an_existing_cluster(ray_installed, uninterrupted, no_ray_l
     port = _free_port()
     ray_bin = Path(sys.executable).parent / "ray"
     head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", f"--port={port}", "--num-cpus=2",
-                             "--include-dashboard=false", "--object-store-memory=78643200", "--disable-usage-stats"],
+                             "--include-dashboard=false", "--object-store-memory=78643200",
+                             "--disable-usage-stats"],
                             env=_env(), cwd=tmp_path, stdout=open(tmp_path / "head.log", "w"),
                             stderr=subprocess.STDOUT, start_new_session=True)
+    address = None
     try:
         sweep_dir = tmp_path / "multirun"
         found = re.compile(rf"(\d+\.\d+\.\d+\.\d+):{port}")  # `ray start` prints the address to connect to
@@ -332,6 +341,10 @@ def test_ray_sweep_on_an_existing_cluster(ray_installed, uninterrupted, no_ray_l
         except subprocess.TimeoutExpired:
             os.killpg(head.pid, signal.SIGKILL)
             head.wait(60)
+        # `ray stop` would also forget the cluster `ray start` recorded as this machine's latest: do that much
+        current = Path("/tmp/ray/ray_current_cluster")
+        if address and current.exists() and current.read_text().strip() == address:
+            current.unlink()
     for run in RUNS:
         assert resumed_at(sweep_dir / run) == [600]
         assert (sweep_dir / run / "metrics.csv").read_bytes() == uninterrupted[run]
@@ -343,9 +356,10 @@ def test_ray_sweep_on_an_existing_cluster(ray_installed, uninterrupted, no_ray_l
 def test_slurm_launcher_config_asks_sbatch_for_what_the_readme_says(tmp_path):
     """``hydra/launcher=slurm`` all the way to the sbatch script, with a stand-in ``sbatch`` that keeps it.
 
-    No Slurm here, so the stand-in (with an ``srun`` that only exists) refuses the job after saving its script; the script shows what a real
-    cluster would get: the partition, the time limit, one CPU per torch thread, the memory, the
-    preemption/timeout signal submitit handles, --requeue, and one array task per run of the sweep.
+    No Slurm here, so the stand-in (with an ``srun`` that only exists) refuses the job after saving its
+    script; the script shows what a real cluster would get: the partition, the time limit, one CPU per
+    torch thread, the memory, the preemption/timeout signal submitit handles, --requeue, and one array
+    task per run of the sweep.
     """
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     bin_dir = tmp_path / "bin"
@@ -369,6 +383,7 @@ def test_slurm_launcher_config_asks_sbatch_for_what_the_readme_says(tmp_path):
     assert any(line.startswith(f"#SBATCH --output={sweep_dir}/.submitit/") for line in sbatch)
     # one CPU per torch thread: raising training.num_threads raises cpus_per_task with it
     proc = subprocess.run([sys.executable, *SWEEP, f"hydra.sweep.dir={sweep_dir}", "hydra/launcher=slurm",
-                           "training.num_threads=4"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+                           "training.num_threads=4"], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=300)
     assert "#SBATCH --cpus-per-task=4" in script.read_text().splitlines()
     assert not any(line.startswith("#SBATCH --partition") for line in script.read_text().splitlines())
