@@ -13,7 +13,7 @@ ray:
     address: auto          # the cluster this machine belongs to; or <head ip>:6379
     # The launcher passes its own 75 MB object store size to ray.init unless one is set, which Ray
     # refuses when it connects to an existing cluster (the cluster's `ray start` sizes it): unset it.
-    object_store_memory: null
+    object_store_memory: null   # the cluster's own (set by `ray start`)
   remote:
     num_cpus: ${training.num_threads}   # CPUs Ray reserves per job: one per torch thread
     max_retries: 3         # a job whose worker or node dies is run again and resumes from its checkpoint

@@ -14,7 +14,7 @@ mem_gb: 8                  # the paper's 500k-transition replay memory and its c
 # Preemption: Slurm signals the job, submitit requeues it (scontrol requeue) and the re-run job resumes
 # from the run folder's checkpoint (training.resume=true). Timeouts: USR2 signal_delay_s before --time,
 # requeued the same way at most max_num_timeout times.
-signal_delay_s: 120
-max_num_timeout: 3
+signal_delay_s: 120        # seconds between the USR2 warning and Slurm's --time limit
+max_num_timeout: 3         # requeues after a timeout (preemptions are requeued regardless)
 additional_parameters:
   requeue: true            # sbatch --requeue: Slurm may requeue the job on preemption or node failure
