@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import logging
 import math
 import os
 import random
@@ -54,6 +55,8 @@ from rpf_torchrl.modules import (
 )
 from rpf_torchrl.modules.ensemble import slice_members
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
+
+log = logging.getLogger(__name__)
 
 #: What the replay buffer stores of each transition (the actors' Q-values and c_v are not kept).
 REPLAY_KEYS = (
@@ -505,6 +508,8 @@ class Trainer:
         for a population)."""
         tcfg, ecfg = self.cfg.training, self.cfg.evaluation
         resumed = tcfg.resume and self.load_checkpoint()
+        if resumed:  # under Hydra this line lands in the run folder's <job name>.log (train.log)
+            log.info("resumed from the checkpoint at step %d of %d", self.steps, tcfg.total_steps)
         self.loggers = [self._make_logger(i, self._logger_states[i] if resumed else None) for i in range(len(self.dirs))]
         if not resumed:
             for i, logger in enumerate(self.loggers):
