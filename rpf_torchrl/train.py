@@ -1,9 +1,13 @@
 """The off-policy training loop of the paper (Algorithm 1), for the RPF ensemble and the DQN baseline.
 
 collector (TorchRL ``Collector`` over the batched env) -> :class:`~rpf_torchrl.data.BootstrapReplayBuffer`
+(with the frozen prior's values of every member at s and s', so no update runs the prior network)
 -> one update of every member per collected environment step (after ``learning_starts``)
 -> ``HardUpdate`` of the target -> evaluation every ``evaluation.interval`` steps on the fixed test
 set -> TorchRL logger (``train/``, ``eval/``, ``time/`` metrics) -> atomic checkpoint.
+
+A run trains a *population* of seeds in lockstep (``training.seeds``; a single run is a population of
+one, the same code): see :class:`Trainer`. Each seed writes its own run folder, exactly as if trained alone.
 
 A run folder holds:
 
