@@ -8,7 +8,7 @@ defaults:
   - evaluation: default    # the fixed test set and the out-of-distribution sweep
   - logger: csv            # csv (default) or tensorboard
   - _self_                 # this file's values; the experiment preset below may override them
-  - optional experiment: null  # presets: paper (full scale), quick (README main job)
+  - experiment: null       # presets: paper (full scale), quick (README main job); a misspelt one fails
 
 seed: 0                    # seeds every RNG of the run (torch, numpy, random, env, buffer, member sampler)
 experiment_name: default   # names the folder under outputs/ that holds the runs

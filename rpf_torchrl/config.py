@@ -18,7 +18,8 @@ ValueError: agent.p_add=0.0 is outside (0, 1]
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import asdict, dataclass, field
 from typing import Any, List, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -120,6 +121,13 @@ class TrainingConfig:
         _check(self.checkpoint_interval >= 1, "training.checkpoint_interval", self.checkpoint_interval, "[1, inf)")
         _check(self.num_threads >= 1, "training.num_threads", self.num_threads, "[1, inf)")
         batch = self.num_envs * self.steps_per_collect
+        for key, value in (("total_steps", self.total_steps), ("stop_after_steps", self.stop_after_steps)):
+            if value is not None and value % batch:
+                raise ValueError(
+                    f"training.{key}={value} must be a multiple of training.num_envs * training.steps_per_collect"
+                    f" = {batch} (the collector steps in batches of {batch}; the run would stop at "
+                    f"{-(-value // batch) * batch})"
+                )
         if self.checkpoint_interval % batch:
             raise ValueError(
                 f"training.checkpoint_interval={self.checkpoint_interval} must be a multiple of "
@@ -179,6 +187,24 @@ class Config:
         _check(0 <= self.seed < 2**31, "seed", self.seed, "[0, 2**31)")
         if self.seed == self.evaluation.seed:
             raise ValueError(f"seed={self.seed} equals evaluation.seed: the test set must be disjoint from training")
+        # every member needs a minibatch's worth of transitions, both in the memory and at the first update
+        # (else sampling fails, or draws ~batch_size / p_add candidates per member: p_add=1e-9 would need TBs)
+        a, t = self.agent, self.training
+        share = t.replay_capacity * a.p_add
+        if share < a.batch_size:
+            raise ValueError(
+                f"training.replay_capacity={t.replay_capacity} is too small for agent.p_add={a.p_add} and "
+                f"agent.batch_size={a.batch_size}: each member's share (replay_capacity * p_add = {share:g}) "
+                f"must be >= batch_size, i.e. replay_capacity >= {math.ceil(a.batch_size / a.p_add)}"
+            )
+        batch = t.num_envs * t.steps_per_collect
+        first = min(t.replay_capacity, (t.learning_starts // batch + 1) * batch)  # transitions at the 1st update
+        if first * a.p_add < a.batch_size:
+            raise ValueError(
+                f"training.learning_starts={t.learning_starts} is too small for agent.p_add={a.p_add} and "
+                f"agent.batch_size={a.batch_size}: the first update would find about {first * a.p_add:g} "
+                f"transitions per member; learning_starts must be >= {math.ceil(a.batch_size / a.p_add)}"
+            )
 
 
 def register_configs() -> None:
@@ -195,10 +221,35 @@ def register_configs() -> None:
 register_configs()
 
 
+#: The only float keys that may be infinite (``agent.cv_safe=inf``: no confidence criterion, the DQN baseline).
+INFINITE_OK = frozenset({"agent.cv_safe"})
+
+
+def _check_keys_and_floats(values: Any, schema: Any, prefix: str = "") -> None:
+    """Refuse keys the schema does not have (e.g. ``+agent.foo=1``) and NaN / infinite floats."""
+    if isinstance(values, dict):
+        if isinstance(schema, dict):
+            unknown = [k for k in values if k not in schema]
+            if unknown:
+                where = prefix[:-1] or "the config"
+                raise ValueError(f"{prefix}{unknown[0]} is not a key of {where} (known: {', '.join(schema)})")
+        for k, v in values.items():
+            _check_keys_and_floats(v, schema.get(k) if isinstance(schema, dict) else None, f"{prefix}{k}.")
+    elif isinstance(values, list):
+        for v in values:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError(f"{prefix[:-1]}={values!r} holds a non-finite value")
+    elif isinstance(values, float) and not math.isfinite(values):
+        key = prefix[:-1]
+        if math.isnan(values) or key not in INFINITE_OK:
+            raise ValueError(f"{key}={values!r} is not finite")
+
+
 def to_config(cfg: DictConfig | Config) -> Config:
-    """Turn a composed DictConfig into the typed :class:`Config`, checking every range."""
+    """Turn a composed DictConfig into the typed :class:`Config`, checking every key and range."""
     if isinstance(cfg, Config):
         return cfg
+    _check_keys_and_floats(OmegaConf.to_container(cfg, resolve=True), asdict(Config()))
     obj = OmegaConf.to_object(cfg)
     if not isinstance(obj, Config):
         raise TypeError(f"expected a config composed on the 'base_config' schema, got {type(obj).__name__}")

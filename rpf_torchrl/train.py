@@ -24,7 +24,6 @@ import csv
 import math
 import os
 import random
-import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -41,6 +40,15 @@ from torchrl.modules import EGreedyModule
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
+from rpf_torchrl.checkpoint import (
+    CheckpointError,
+    CheckpointStore,
+    RunLock,
+    check_resume_config,
+    load_state,
+    restore_csv_scalars,
+    save_state,
+)
 from rpf_torchrl.config import AgentConfig, Config, to_config
 from rpf_torchrl.data import BootstrapReplayBuffer
 from rpf_torchrl.envs import IntersectionEnv
@@ -164,6 +172,21 @@ def _write_csv_atomic(path: Path, rows: list[dict[str, Any]]) -> None:
     os.replace(tmp, path)
 
 
+def check_finite_loss(loss: torch.Tensor, *, step: int, update: int) -> None:
+    """Stop training on a NaN or infinite loss, naming the step (a diverged run must not exit 0)."""
+    if not bool(torch.isfinite(loss).all()):
+        raise FloatingPointError(f"non-finite loss {float(loss)} at step {step} (update {update}): training "
+                                 "diverged; lower agent.lr or check the config")
+
+
+def check_finite_network(net: torch.nn.Module, *, step: int) -> None:
+    """Stop training when a weight (hence a Q-value) became NaN or infinite, naming the step."""
+    for name, p in net.named_parameters():
+        if not bool(torch.isfinite(p).all()):
+            raise FloatingPointError(f"non-finite weights ({name}) at step {step}: the Q-values are not finite; "
+                                     "training diverged, lower agent.lr or check the config")
+
+
 def save_agent(path: Path, net: EnsembleQNetwork, cfg: Config, step: int) -> None:
     """Write the networks only (and the config that built them), atomically."""
     tmp = path.with_suffix(".tmp")
@@ -180,6 +203,7 @@ class Trainer:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.lock = RunLock(self.run_dir).acquire()  # a second run in this folder refuses here, before building
         tcfg, acfg = cfg.training, cfg.agent
         torch.set_num_threads(tcfg.num_threads)
         seed_everything(cfg.seed)
@@ -207,6 +231,7 @@ class Trainer:
         self._window: dict[str, list[float]] = {"return": [], "success": [], "collision": [], "loss": []}
         self.wall_time = 0.0
         self.logger = None
+        self.checkpoints = CheckpointStore(self.checkpoint_dir)
 
     # ------------------------------------------------------------------ checkpoints
     @property
@@ -234,37 +259,33 @@ class Trainer:
                 "numpy": np.random.get_state(),
                 "python": random.getstate(),
             },
-            "logger": self.logger.state_dict() if self.logger is not None else None,
+            # the logger's counters and rows; its folder is always <run folder>/logs (not stored: a run folder moves)
+            "logger": ({k: v for k, v in self.logger.state_dict().items() if k != "log_dir"}
+                       if self.logger is not None else None),
             "config": asdict(self.cfg),
         }
 
     def save_checkpoint(self) -> None:
-        """Write the checkpoint atomically: build it aside, then swap folders."""
-        tmp = self.run_dir / "checkpoint.tmp"
-        old = self.run_dir / "checkpoint.old"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        torch.save(self.state_dict(), tmp / "state.pt")
-        self.buffer.dumps(tmp / "replay")
-        if self.checkpoint_dir.exists():
-            os.replace(self.checkpoint_dir, old)
-        os.replace(tmp, self.checkpoint_dir)
-        shutil.rmtree(old, ignore_errors=True)
+        """Write a new checkpoint version (tensors + JSON, sealed with checksums) and publish it atomically;
+        see :class:`~rpf_torchrl.checkpoint.CheckpointStore`."""
+        def write(folder: Path) -> None:
+            save_state(self.state_dict(), folder)
+            self.buffer.dumps(folder / "replay")
+
+        self.checkpoints.save(self.steps, write)
 
     def load_checkpoint(self) -> bool:
-        """Restore from ``checkpoint/`` (or a half-swapped ``checkpoint.old/``); False if there is none."""
-        ckpt = self.checkpoint_dir
-        if not (ckpt / "state.pt").exists():
-            ckpt = self.run_dir / "checkpoint.old"
-            if not (ckpt / "state.pt").exists():
-                return False
-        state = torch.load(ckpt / "state.pt", weights_only=False)
-        saved_cfg = state["config"]
-        if saved_cfg["agent"] != asdict(self.cfg.agent) or saved_cfg["env"] != asdict(self.cfg.env):
-            raise ValueError(
-                f"the checkpoint in {ckpt} was written by a different agent/env config; "
-                "use another run folder or training.resume=false"
-            )
+        """Restore the newest valid checkpoint (falling back, with a warning, past a corrupt one); False if
+        there is none. Refuses a checkpoint written with another config (all but ``RESUMABLE_KEYS``)."""
+        found = self.checkpoints.load(load_state)
+        if found is None:
+            return False
+        state, ckpt = found
+        check_resume_config(state["config"], asdict(self.cfg), source=ckpt)
+        c = state["counters"]
+        if self.cfg.training.total_steps < c["steps"]:
+            raise ValueError(f"training.total_steps={self.cfg.training.total_steps} is below the step of the "
+                             f"checkpoint in {ckpt} ({c['steps']}): raise it, or use training.resume=false")
         self.net.load_state_dict(state["net"])
         self.loss.load_state_dict(state["loss"])
         self.optim.load_state_dict(state["optim"])
@@ -273,8 +294,10 @@ class Trainer:
         self.env.base_env.load_state_dict(state["env"])
         self.env.transform.load_state_dict(state["env_transforms"])
         self.collector._carrier.update(state["carrier"])
-        self.buffer.loads(ckpt / "replay")
-        c = state["counters"]
+        try:
+            self.buffer.loads(ckpt / "replay")
+        except (ValueError, OSError, RuntimeError) as e:
+            raise CheckpointError(f"the replay memory in {ckpt / 'replay'} cannot be loaded: {e}") from None
         self.steps, self.updates, self.episodes = c["steps"], c["updates"], c["episodes"]
         self.wall_time = state["wall_time"]
         self.eval_rows, self.train_rows, self._window = state["eval_rows"], state["train_rows"], state["window"]
@@ -282,10 +305,16 @@ class Trainer:
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["python"])
         self._logger_state = state["logger"]
+        # the files written after this checkpoint (by the run that was killed) are rewritten from it
+        _write_csv_atomic(self.run_dir / "metrics.csv", self.eval_rows)
+        if self.train_rows:
+            _write_csv_atomic(self.run_dir / "train_log.csv", self.train_rows)
         return True
 
     # ------------------------------------------------------------------ the loop
     def _make_logger(self, state: dict | None):
+        """The TorchRL logger, always under ``<run folder>/logs``. Resumed (``state``): its counters are
+        restored and the CSV files rewritten to the checkpoint's rows; fresh: stale CSV files are removed."""
         backend = self.cfg.logger.backend
         if backend == "none":
             return None
@@ -294,6 +323,10 @@ class Trainer:
 
             if importlib.util.find_spec("tensorboard") is None:
                 raise ImportError("logger=tensorboard needs the tensorboard package: pip install -e '.[tensorboard]'")
+        if backend == "csv":
+            restore_csv_scalars(self.run_dir / "logs", (state or {}).get("local", {}).get("scalars", {}))
+        if state is not None:
+            state = {**state, "log_dir": str(self.run_dir), "exp_name": "logs"}
         return get_logger(backend, logger_name=str(self.run_dir), experiment_name="logs", state_dict=state)
 
     def _log(self, row: dict[str, Any]) -> None:
@@ -317,6 +350,9 @@ class Trainer:
         for _ in range(n):
             loss_td = update_step(self.buffer, self.loss, self.optim, self.updater)
             self.updates += 1
+            check_finite_loss(loss_td["loss"], step=self.steps, update=self.updates)
+        if n:
+            check_finite_network(self.net, step=self.steps)
         if n:
             self._window["loss"].append(float(loss_td["loss"].detach()))
 
@@ -353,6 +389,12 @@ class Trainer:
 
     def run(self) -> dict[str, Any]:
         tcfg, ecfg = self.cfg.training, self.cfg.evaluation
+        try:
+            return self._run(tcfg, ecfg)
+        finally:
+            self.lock.release()
+
+    def _run(self, tcfg, ecfg) -> dict[str, Any]:
         resumed = tcfg.resume and self.load_checkpoint()
         self.logger = self._make_logger(getattr(self, "_logger_state", None) if resumed else None)
         if self.logger is not None and not resumed:

@@ -45,7 +45,7 @@ def test_debug_run_finishes_and_writes_metrics(agent, tmp_path):
         assert eps[-1] < eps[0] <= 1.0
     else:
         assert float(rows[0]["eval/cv_p99"]) > 0  # an untrained ensemble disagrees
-    assert (tmp_path / "agent.pt").exists() and (tmp_path / "checkpoint" / "state.pt").exists()
+    assert (tmp_path / "agent.pt").exists() and (tmp_path / "checkpoint" / "LATEST").exists()
     assert (tmp_path / "logs").exists()  # the TorchRL CSV logger's folder
 
 
@@ -89,7 +89,7 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(agent, tmp_path):
 
 def test_resume_refuses_a_checkpoint_of_another_agent(tmp_path):
     train(compose(TINY + ["training.stop_after_steps=200"]), run_dir=tmp_path)
-    with pytest.raises(ValueError, match="different agent"):
+    with pytest.raises(ValueError, match=r"agent\.prior_scale=3\.0 differs"):
         train(compose(TINY + ["agent.prior_scale=3.0"]), run_dir=tmp_path)
 
 

@@ -55,6 +55,7 @@ original would have.
 
 from __future__ import annotations
 
+import json
 import math
 import mmap
 from collections import OrderedDict
@@ -68,7 +69,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
-__all__ = ["BootstrapSampler", "BootstrapReplayBuffer", "make_bootstrap_replay_buffer"]
+__all__ = ["BootstrapSampler", "BootstrapReplayBuffer", "check_memmap_sizes", "make_bootstrap_replay_buffer"]
 
 MASK_KEY = "bootstrap_mask"
 BITS_KEY = "bootstrap_bits"
@@ -659,6 +660,25 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         index = self.extend(data.unsqueeze(0))
         return int(index[0]) if index.numel() else -1
 
+    def dumps(self, path) -> None:
+        """TorchRL's :meth:`~torchrl.data.ReplayBuffer.dumps` (memmaps, JSON metadata, the sampler's and the
+        generator's states as tensors) without the pickled prefetch queue: this buffer never prefetches."""
+        if self._prefetch:
+            raise ValueError("BootstrapReplayBuffer.dumps does not save a prefetch queue (prefetch must be off)")
+        super().dumps(path)
+        (Path(path) / "prefetch.pkl").unlink(missing_ok=True)
+
+    def loads(self, path) -> None:
+        """Load what :meth:`dumps` wrote. Nothing is unpickled: a folder with a ``prefetch.pkl`` or
+        ``transform.t`` is refused, and every storage memmap must have the size its metadata gives
+        (a truncated or padded file is named, not loaded as zeros)."""
+        path = Path(path)
+        for name in ("prefetch.pkl", "transform.t"):
+            if (path / name).exists():
+                raise ValueError(f"{path / name}: this buffer never writes it and does not load it (pickle)")
+        check_memmap_sizes(path)
+        super().loads(path)
+
     def __getstate__(self) -> dict[str, Any]:
         # the packed cache is derived data: never pickled (rebuilt at the first sample)
         state = super().__getstate__()
@@ -810,6 +830,29 @@ class _PackedRows:
                 node = node.setdefault(part, {})
             node[path[-1]] = out
         return tree
+
+
+def check_memmap_sizes(folder) -> None:
+    """Raise ``ValueError`` naming the first ``*.memmap`` under ``folder`` whose size differs from the
+    shape x dtype its TensorDict ``meta.json`` gives (a truncated, padded or missing file)."""
+    folder = Path(folder)
+    for meta_path in sorted(folder.rglob("meta.json")):
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{meta_path} is unreadable ({type(e).__name__}: {e})") from None
+        for key, entry in meta.items():
+            if not (isinstance(entry, dict) and "shape" in entry and "dtype" in entry):
+                continue
+            file = meta_path.parent / f"{key}.memmap"
+            dtype = getattr(torch, str(entry["dtype"]).replace("torch.", ""), None)
+            if not isinstance(dtype, torch.dtype):
+                raise ValueError(f"{meta_path} gives an unknown dtype {entry['dtype']!r} for {key}")
+            expected = math.prod(entry["shape"]) * torch.empty((), dtype=dtype).element_size()
+            size = file.stat().st_size if file.is_file() else None
+            if size != expected:
+                raise ValueError(f"{file} has {'no file' if size is None else f'{size} bytes'}; "
+                                 f"its shape {entry['shape']} ({entry['dtype']}) needs {expected} bytes")
 
 
 def _empty_rows(rows: int, words: int) -> torch.Tensor:

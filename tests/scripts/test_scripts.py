@@ -96,7 +96,7 @@ def test_a_killed_run_resumes_to_the_same_metrics(tmp_path):
     proc = subprocess.Popen([sys.executable, *args, f"hydra.run.dir={killed}"], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
-    while not (killed / "checkpoint" / "state.pt").exists() and time.time() < deadline:
+    while not (killed / "checkpoint" / "LATEST").exists() and time.time() < deadline:
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     assert proc.wait() == -signal.SIGKILL  # it was killed mid-run, not finished
