@@ -62,6 +62,15 @@ class CheckpointError(RuntimeError):
     """A checkpoint folder that is missing, incomplete or corrupt (the message names the file)."""
 
 
+class ResumeError(ValueError):
+    """A checkpoint that this config may not continue (the message names the key)."""
+
+
+class RunFolderBusy(RuntimeError):
+    """Another live process holds the run folder's lock."""
+
+
+
 # ---------------------------------------------------------------------------------------- state files
 def _encode(obj: Any, tensors: dict[str, torch.Tensor], where: str) -> Any:
     if obj is None or isinstance(obj, (bool, str)):
@@ -339,7 +348,7 @@ class RunLock:
             f.seek(0)
             holder = f.read().strip() or "another process"
             f.close()
-            raise RuntimeError(f"the run folder {self.path.parent} is in use by {holder} (lock {self.path}); "
+            raise RunFolderBusy(f"the run folder {self.path.parent} is in use by {holder} (lock {self.path}); "
                                "wait for it to finish or use another folder") from None
         f.seek(0)
         f.truncate()
@@ -394,7 +403,7 @@ def check_resume_config(saved: dict, current: dict, *, source: str | os.PathLike
         a, b = _flatten(saved), _flatten(current)
         key = diff[0]
         more = f" (and {len(diff) - 1} more: {', '.join(diff[1:4])}{'…' if len(diff) > 4 else ''})" if len(diff) > 1 else ""
-        raise ValueError(
+        raise ResumeError(
             f"{key}={b.get(key, '<absent>')!r} differs from the checkpoint's {a.get(key, '<absent>')!r} in {source}"
             f"{more}; only {', '.join(sorted(RESUMABLE_KEYS))} may change on resume: "
             "use another run folder or training.resume=false"
@@ -424,6 +433,8 @@ __all__ = [
     "CheckpointError",
     "CheckpointStore",
     "RESUMABLE_KEYS",
+    "ResumeError",
+    "RunFolderBusy",
     "RunLock",
     "check_resume_config",
     "config_differences",

@@ -222,24 +222,55 @@ def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float:
     return float(u / (pos.size * neg.size))
 
 
+class AgentFileError(ValueError):
+    """An ``agent.pt`` that is missing, empty or not one written by training (the message names the file)."""
+
+
+def read_agent_file(path: str | os.PathLike) -> dict:
+    """The contents of an ``agent.pt`` (``net``, ``config``, ``step``), loaded with ``weights_only=True``
+    (tensors and plain containers only: a file cannot run code). ``path`` may be a run folder."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "agent.pt"
+    if not path.is_file():
+        raise AgentFileError(f"{path}: no such agent file")
+    if path.stat().st_size == 0:
+        raise AgentFileError(f"{path} is empty (0 bytes)")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any failure to read means "not an agent file"
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise AgentFileError(f"{path} is not an agent file written by training ({type(e).__name__}: {first[:120]})") from None
+    if not (isinstance(blob, dict) and {"net", "config", "step"} <= set(blob) and isinstance(blob["config"], dict)):
+        keys = sorted(blob) if isinstance(blob, dict) else type(blob).__name__
+        raise AgentFileError(f"{path} is not an agent file written by training (it holds {keys}, "
+                             "not net/config/step)")
+    return blob
+
+
 def load_agent(path: str | os.PathLike) -> tuple[EnsembleQNetwork, Config]:
-    """Load an ``agent.pt`` written by training (networks only) and the config that built it."""
+    """Load an ``agent.pt`` written by training (networks only) and the config that built it
+    (:func:`read_agent_file`: ``weights_only=True``); :class:`AgentFileError` names a bad file."""
     from rpf_torchrl.train import make_network
 
     path = Path(path)
     if path.is_dir():
         path = path / "agent.pt"
-    blob = torch.load(path, map_location="cpu", weights_only=False)
+    blob = read_agent_file(path)
     c = blob["config"]
-    cfg = Config(
-        env=IntersectionConfig(**c["env"]),
-        agent=AgentConfig(**c["agent"]),  # its network dict becomes a NetworkConfig in __post_init__
-        evaluation=EvaluationConfig(**c["evaluation"]),
-        seed=c["seed"],
-        experiment_name=c["experiment_name"],
-    )
-    net = make_network(cfg.agent)
-    net.load_state_dict(blob["net"])
+    try:
+        cfg = Config(
+            env=IntersectionConfig(**c["env"]),
+            agent=AgentConfig(**c["agent"]),  # its network dict becomes a NetworkConfig in __post_init__
+            evaluation=EvaluationConfig(**c["evaluation"]),
+            seed=c["seed"],
+            experiment_name=c["experiment_name"],
+        )
+        net = make_network(cfg.agent)
+        net.load_state_dict(blob["net"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise AgentFileError(f"{path} does not hold a loadable agent ({type(e).__name__}: {first[:160]})") from None
     net.eval()
     return net, cfg
 
@@ -356,5 +387,5 @@ def write_results(result: dict[str, Any], out_dir: str | os.PathLike, stem: str 
     return jpath, cpath
 
 
-__all__ = ["Episodes", "decision_hz", "max_decisions", "TestSet", "evaluate_agent", "load_agent", "render_episode", "roc_auc",
-           "suggest_cv_safe", "write_results"]
+__all__ = ["AgentFileError", "Episodes", "decision_hz", "max_decisions", "TestSet", "evaluate_agent", "load_agent",
+           "read_agent_file", "render_episode", "roc_auc", "suggest_cv_safe", "write_results"]

@@ -65,11 +65,16 @@ Sweep = dict[str, dict[int, Run]]
 
 def _read_metrics(path: Path) -> dict[str, np.ndarray]:
     """``metrics.csv`` as ``{column: float array}``, sorted by step, one row per step (the last one wins)."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise ValueError(f"{path} is not a readable CSV file ({type(e).__name__})") from None
     if not rows:
         return {}
     columns = list(rows[0].keys())
+    if None in columns or any(None in r for r in rows):
+        raise ValueError(f"{path} has rows with more fields than its header")
 
     def num(x: str | None) -> float:
         try:
@@ -81,6 +86,9 @@ def _read_metrics(path: Path) -> dict[str, np.ndarray]:
     if "step" not in data:
         raise ValueError(f"{path} has no 'step' column (columns: {columns})")
     steps = data["step"]
+    if not np.isfinite(steps).all():
+        bad = int(np.flatnonzero(~np.isfinite(steps))[0]) + 2
+        raise ValueError(f"{path} line {bad}: the step is not a number")
     # keep the last row of each step (a resumed run may re-log one), then sort by step
     _, last_rev = np.unique(steps[::-1], return_index=True)
     keep = np.sort(len(steps) - 1 - last_rev)
@@ -105,19 +113,29 @@ def load_sweep(folder: str | os.PathLike, *, min_step: int | None = None) -> Swe
     if not folder.is_dir():
         raise FileNotFoundError(f"sweep folder {folder} does not exist")
     sweep: Sweep = {}
+    skipped: list[str] = []
+
+    def skip(reason: str) -> None:
+        skipped.append(reason)
+        warnings.warn(f"skipping {reason}", stacklevel=3)
+
     for mpath in sorted(folder.rglob("metrics.csv")):
         run_dir = mpath.parent
         m = _RUN_NAME.match(run_dir.name)
         if m is None:
-            warnings.warn(f"skipping {mpath}: its folder is not named <agent>_seed<seed>", stacklevel=2)
+            skip(f"{mpath}: its folder is not named <agent>_seed<seed>")
             continue
         agent, seed = m["agent"], int(m["seed"])
-        metrics = _read_metrics(mpath)
+        try:
+            metrics = _read_metrics(mpath)
+        except (OSError, ValueError) as e:
+            skip(f"{mpath}: broken ({e})")
+            continue
         if not metrics or metrics["step"].size == 0:
-            warnings.warn(f"skipping {mpath}: no evaluation rows", stacklevel=2)
+            skip(f"{mpath}: no evaluation rows")
             continue
         if min_step is not None and metrics["step"][-1] < min_step:
-            warnings.warn(f"skipping {run_dir}: at step {int(metrics['step'][-1])} < {min_step}", stacklevel=2)
+            skip(f"{run_dir}: at step {int(metrics['step'][-1])} < {min_step}")
             continue
         epath = run_dir / "evaluation.json"
         evaluation = None
@@ -132,6 +150,8 @@ def load_sweep(folder: str | os.PathLike, *, min_step: int | None = None) -> Swe
                           stacklevel=2)
             run = keep
         sweep[agent][seed] = run
+    if not sweep and skipped:
+        raise ValueError(f"no usable runs in {folder}: skipped " + "; ".join(skipped))
     if not sweep:
         raise ValueError(f"no runs in {folder}: expected <agent>_seed<seed>/metrics.csv somewhere below it")
     known = list(AGENT_LABELS)  # rpf, dqn first, then any other agent alphabetically

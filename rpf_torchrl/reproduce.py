@@ -30,9 +30,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from rpf_torchrl.evaluation import evaluate_agent, load_agent, write_results
+from rpf_torchrl.evaluation import evaluate_agent, load_agent, read_agent_file, write_results
 
 #: summary variant -> (agent, policy in evaluation.json)
 VARIANTS = {
@@ -45,7 +44,7 @@ VARIANTS = {
 
 def agent_step(run: str | Path) -> int:
     """The training step of a run's ``agent.pt`` (the latest networks it wrote)."""
-    return int(torch.load(Path(run) / "agent.pt", weights_only=False, map_location="cpu")["step"])
+    return int(read_agent_file(Path(run) / "agent.pt")["step"])
 
 
 def find_runs(folder: str | Path, *, min_step: int | None = None) -> dict[str, dict[int, Path]]:

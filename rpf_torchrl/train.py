@@ -43,6 +43,7 @@ from tqdm.auto import tqdm
 from rpf_torchrl.checkpoint import (
     CheckpointError,
     CheckpointStore,
+    ResumeError,
     RunLock,
     check_resume_config,
     load_state,
@@ -284,7 +285,7 @@ class Trainer:
         check_resume_config(state["config"], asdict(self.cfg), source=ckpt)
         c = state["counters"]
         if self.cfg.training.total_steps < c["steps"]:
-            raise ValueError(f"training.total_steps={self.cfg.training.total_steps} is below the step of the "
+            raise ResumeError(f"training.total_steps={self.cfg.training.total_steps} is below the step of the "
                              f"checkpoint in {ckpt} ({c['steps']}): raise it, or use training.resume=false")
         self.net.load_state_dict(state["net"])
         self.loss.load_state_dict(state["loss"])

@@ -11,9 +11,10 @@ out-of-distribution sweep; writes evaluation.json / evaluation.csv next to the c
 import argparse
 import json
 import math
+import os
 from pathlib import Path
 
-from rpf_torchrl.evaluation import evaluate_agent, load_agent, render_episode, write_results
+from rpf_torchrl.evaluation import AgentFileError, evaluate_agent, load_agent, render_episode, write_results
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = ROOT / "outputs" / "paper" / "agents" / "rpf.pt"
@@ -33,6 +34,26 @@ def main(argv=None):
     p.add_argument("--episode", type=int, default=0, help="which test episode the GIF shows")
     p.add_argument("--gif-speed", type=float, default=None, help="OOD speed for the GIF episode")
     args = p.parse_args(argv)
+    # every argument is checked before the (long) evaluation runs
+    for v in args.speeds or []:
+        if not (math.isfinite(v) and v > 0):
+            raise SystemExit(f"error: --speeds {v} must be a finite speed > 0 (m/s)")
+    if args.gif_speed is not None and not (math.isfinite(args.gif_speed) and args.gif_speed > 0):
+        raise SystemExit(f"error: --gif-speed={args.gif_speed} must be a finite speed > 0 (m/s)")
+    if args.gif_speed is not None and not args.gif:
+        raise SystemExit("error: --gif-speed needs --gif")
+    if args.gif:
+        gif = Path(args.gif)
+        if gif.suffix.lower() != ".gif":
+            raise SystemExit(f"error: --gif {gif} must name a .gif file")
+        if gif.is_dir() or not gif.parent.resolve().is_dir() or not os.access(gif.parent.resolve(), os.W_OK):
+            raise SystemExit(f"error: --gif {gif}: cannot write there (the folder {gif.parent} must exist)")
+    if args.episodes is not None and args.episodes < 1:
+        raise SystemExit(f"error: --episodes={args.episodes} must be >= 1")
+    if args.cv_safe is not None and not args.cv_safe > 0:
+        raise SystemExit(f"error: --cv-safe={args.cv_safe} must be > 0")
+    if args.episode < 0:
+        raise SystemExit(f"error: --episode={args.episode} must be >= 0")
 
     shipped = args.checkpoint is None
     path = SHIPPED if shipped else Path(args.checkpoint)
@@ -42,13 +63,15 @@ def main(argv=None):
         hint = (" (no agent is shipped yet: train one with `make train` and pass outputs/quick/rpf_seed0)"
                 if shipped else "")
         raise SystemExit(f"no checkpoint at {path}{hint}")
-    net, cfg = load_agent(path)
+    try:
+        net, cfg = load_agent(path)
+    except AgentFileError as e:
+        raise SystemExit(f"error: {e}") from None
     if args.episodes is not None:
-        if args.episodes < 1:
-            raise SystemExit(f"--episodes={args.episodes} must be >= 1")
         cfg.evaluation.num_episodes = args.episodes
-    if args.cv_safe is not None and not args.cv_safe > 0:
-        raise SystemExit(f"--cv-safe={args.cv_safe} must be > 0")
+    if args.gif and args.episode >= cfg.evaluation.num_episodes:
+        raise SystemExit(f"error: --episode={args.episode} is outside the {cfg.evaluation.num_episodes} test "
+                         f"episodes [0, {cfg.evaluation.num_episodes - 1}] (see --episodes)")
     result = evaluate_agent(net, cfg, cv_safe=args.cv_safe, ood_speeds=args.speeds)
     if args.out:
         out = Path(args.out)
