@@ -114,3 +114,61 @@ def test_every_yaml_key_has_a_comment():
 
 def test_config_schema_is_the_dataclass():
     assert isinstance(to_config(compose()), Config)
+
+
+def test_a_misspelt_experiment_is_refused():
+    with pytest.raises((ConfigCompositionException, HydraException), match="experiment/qiuck"):
+        compose(["experiment=qiuck"])
+    assert to_config(compose()).training.total_steps == 3_000_000  # no experiment: the defaults
+    assert to_config(compose(["experiment=quick"])).experiment_name == "quick"
+
+
+@pytest.mark.parametrize("override, message", [
+    ("+agent.foo=1", "agent.foo is not a key of agent"),
+    ("+foo=1", "foo is not a key of the config"),
+    ("+agent.network.width=3", "agent.network.width is not a key of agent.network"),
+    ("+env.speed=3", "env.speed is not a key of env"),
+])
+def test_added_unknown_keys_are_refused(override, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        to_config(compose([override]))
+
+
+@pytest.mark.parametrize("override, key", [
+    ("agent.lr=inf", "agent.lr=inf is not finite"),
+    ("agent.lr=nan", "agent.lr=nan is not finite"),
+    ("agent.gamma=nan", "agent.gamma=nan"),
+    ("agent.cv_safe=nan", "agent.cv_safe=nan"),
+    ("evaluation.ood_speeds=[10,inf]", "evaluation.ood_speeds"),
+    ("env.ood_speed=inf", "env.ood_speed=inf"),
+])
+def test_non_finite_values_are_refused(override, key):
+    with pytest.raises(ValueError, match=re.escape(key)):
+        to_config(compose([override]))
+
+
+def test_an_infinite_cv_safe_is_the_dqn_baseline():
+    assert math.isinf(to_config(compose(["agent=dqn"])).agent.cv_safe)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["agent.p_add=1e-9"], "training.replay_capacity=500000 is too small for agent.p_add=1e-09"),
+    (["training=debug", "training.replay_capacity=1"], "training.replay_capacity=1 is too small"),
+    (["training=debug", "training.replay_capacity=5", "training.learning_starts=0"],
+     "training.replay_capacity=5 is too small"),
+    (["training=debug", "training.learning_starts=0"], "training.learning_starts=0 is too small"),
+    (["training=debug", "training.total_steps=601"],
+     "training.total_steps=601 must be a multiple of training.num_envs * training.steps_per_collect = 50"),
+    (["training=debug", "training.num_envs=7", "training.total_steps=600", "training.checkpoint_interval=700"],
+     "training.total_steps=600 must be a multiple"),
+    (["training=debug", "training.stop_after_steps=1"], "training.stop_after_steps=1 must be a multiple"),
+])
+def test_sizes_that_would_fail_later_are_refused_naming_the_keys(overrides, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        to_config(compose(overrides))
+
+
+def test_shipped_presets_pass_the_size_checks():
+    for overrides in ([], ["agent=dqn"], ["experiment=quick"], ["experiment=quick", "agent=dqn"],
+                      ["training=debug"], ["training=debug", "agent=dqn"], ["experiment=paper"]):
+        to_config(compose(overrides))

@@ -1,6 +1,7 @@
 """Per-decision records of a test set and the c_v split by the ego's motion."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,8 +9,9 @@ import torch
 
 from rpf_torchrl.config import EvaluationConfig
 from rpf_torchrl.envs import OBS_FEATURES, IntersectionConfig, IntersectionEnv
-from rpf_torchrl.evaluation import Episodes, TestSet
+from rpf_torchrl.evaluation import AgentFileError, Episodes, TestSet, load_agent, read_agent_file
 from rpf_torchrl.modules import EnsembleQNetwork
+from rpf_torchrl.reproduce import agent_step
 
 
 def _episodes(cv_TN, speed_TN):
@@ -53,3 +55,57 @@ def test_test_set_records_the_ego_speed_of_every_decision():
     speeds = eps.ego_speed_TN[~np.isnan(eps.ego_speed_TN)]
     assert (speeds >= 0).all() and speeds.max() <= env_cfg.obs_speed_scale
     assert len(np.unique(np.round(speeds, 3))) > 3  # the speed changes within the episodes
+
+
+SHIPPED = Path(__file__).resolve().parent.parent / "outputs" / "paper" / "agents" / "rpf.pt"
+
+
+class _RunsCode:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (Path.touch, (Path(self.marker),))
+
+
+def test_the_shipped_agents_load_with_weights_only():
+    for name in ("rpf", "dqn"):
+        net, cfg = load_agent(SHIPPED.with_name(f"{name}.pt"))
+        assert cfg.agent.name == name
+    assert read_agent_file(SHIPPED)["step"] > 0
+
+
+def _bad_agent_files(tmp_path):
+    blob = torch.load(SHIPPED, weights_only=True)
+    (tmp_path / "empty.pt").write_bytes(b"")
+    (tmp_path / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
+    torch.save({"a": torch.ones(2)}, tmp_path / "foreign.pt")
+    torch.save(torch.ones(3), tmp_path / "tensor.pt")
+    torch.save({**blob, "config": {**blob["config"], "agent": {**blob["config"]["agent"], "width": 3}}},
+               tmp_path / "other_version.pt")
+    net = dict(blob["net"])
+    net.pop(next(iter(net)))
+    torch.save({**blob, "net": net}, tmp_path / "missing_weight.pt")
+    (tmp_path / "run_without_agent").mkdir()
+    return {"empty.pt": "is empty", "random.pt": "is not an agent file", "foreign.pt": "not net/config/step",
+            "tensor.pt": "not net/config/step", "other_version.pt": "does not hold a loadable agent",
+            "missing_weight.pt": "does not hold a loadable agent", "nothing.pt": "no such agent file",
+            "run_without_agent": r"run_without_agent/agent\.pt: no such agent file"}
+
+
+def test_bad_agent_files_give_one_line_errors_naming_the_file(tmp_path):
+    for name, message in _bad_agent_files(tmp_path).items():
+        with pytest.raises(AgentFileError, match=message) as info:
+            load_agent(tmp_path / name)
+        assert str(tmp_path / name.split("/")[0]) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_an_agent_file_cannot_run_code(tmp_path):
+    marker = tmp_path / "ran"
+    blob = torch.load(SHIPPED, weights_only=True)
+    torch.save({**blob, "step": _RunsCode(marker)}, tmp_path / "agent.pt")
+    with pytest.raises(AgentFileError, match="is not an agent file"):
+        load_agent(tmp_path)
+    with pytest.raises(AgentFileError):
+        agent_step(tmp_path)
+    assert not marker.exists()

@@ -2,10 +2,13 @@
 
 import csv
 import math
+import re
+import shutil
 
 import pytest
 import torch
 
+from rpf_torchrl.checkpoint import ResumeError, RunFolderBusy
 from rpf_torchrl.config import compose, to_config
 from rpf_torchrl.train import Trainer, train
 
@@ -81,15 +84,100 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(agent, tmp_path):
     assert part["steps"] == 500
     resumed = train(compose(base), run_dir=tmp_path / "resumed")
     assert resumed["steps"] == 600
-    assert _rows(tmp_path / "full" / "metrics.csv") == _rows(tmp_path / "resumed" / "metrics.csv")
-    full_net = torch.load(tmp_path / "full" / "agent.pt", weights_only=False)["net"]
-    res_net = torch.load(tmp_path / "resumed" / "agent.pt", weights_only=False)["net"]
+    assert (tmp_path / "full" / "metrics.csv").read_bytes() == (tmp_path / "resumed" / "metrics.csv").read_bytes()
+    full_net = torch.load(tmp_path / "full" / "agent.pt", weights_only=True)["net"]
+    res_net = torch.load(tmp_path / "resumed" / "agent.pt", weights_only=True)["net"]
     assert all(torch.equal(full_net[k], res_net[k]) for k in full_net)
+    # the logger's files: the rows logged after the checkpoint by the killed run are not duplicated
+    full_logs, res_logs = _scalar_logs(tmp_path / "full"), _scalar_logs(tmp_path / "resumed")
+    assert set(full_logs) == set(res_logs) and "train/loss" in full_logs
+    for name in full_logs:
+        if not name.startswith("time/"):  # wall-clock values differ
+            assert res_logs[name] == full_logs[name], name
+        assert len(res_logs[name].splitlines()) == len(full_logs[name].splitlines()), name
+
+
+def _scalar_logs(run_dir):
+    root = run_dir / "logs" / "scalars"
+    return {p.relative_to(root).with_suffix("").as_posix(): p.read_text() for p in root.rglob("*.csv")}
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory):
+    """A run of TINY with seed 3 stopped at step 400 (checkpoints at 200 and 400), kept read-only."""
+    run = tmp_path_factory.mktemp("stopped") / "rpf_seed3"
+    train(compose(TINY + ["seed=3", "training.stop_after_steps=400"]), run_dir=run)
+    return run
+
+
+@pytest.mark.parametrize("override, key", [
+    ("seed=4", "seed=4 differs from the checkpoint's 3"),
+    ("evaluation.num_episodes=7", "evaluation.num_episodes=7 differs"),
+    ("evaluation.seed=11", "evaluation.seed=11 differs"),
+    ("training.num_envs=4", "training.num_envs=4 differs"),
+    ("training.replay_capacity=3000", "training.replay_capacity=3000 differs"),
+    ("training.steps_per_collect=50", "training.steps_per_collect=50 differs"),
+    ("agent.lr=1e-3", "agent.lr=0.001 differs"),
+    ("env.stop_probability=0.5", "env.stop_probability=0.5 differs"),
+    ("training.total_steps=200", "training.total_steps=200 is below the step of the checkpoint"),
+])
+def test_resume_refuses_any_config_change_but_the_documented_ones(stopped_run, tmp_path, override, key):
+    run = tmp_path / "rpf_seed3"
+    shutil.copytree(stopped_run, run)
+    before = (run / "metrics.csv").read_bytes()
+    with pytest.raises(ResumeError, match=re.escape(key)):
+        train(compose(TINY + ["seed=3", override]), run_dir=run)
+    assert (run / "metrics.csv").read_bytes() == before  # nothing was written
+
+
+def test_resume_accepts_the_documented_changes(stopped_run, tmp_path):
+    run = tmp_path / "rpf_seed3"
+    shutil.copytree(stopped_run, run)
+    final = train(compose(TINY + ["seed=3", "training.total_steps=800", "logger.log_interval=200",
+                                  "training.stop_after_steps=600"]), run_dir=run)
+    assert final["steps"] == 600
+
+
+def test_a_moved_run_folder_resumes_its_logs_in_place(stopped_run, tmp_path):
+    full = tmp_path / "full"
+    train(compose(TINY + ["seed=3"]), run_dir=full)
+    moved = tmp_path / "moved" / "rpf_seed3"
+    shutil.copytree(stopped_run, moved)  # the original stays where it was: nothing may be written there
+    before = {p: p.stat().st_mtime_ns for p in stopped_run.rglob("*")}
+    train(compose(TINY + ["seed=3"]), run_dir=moved)
+    assert {p: p.stat().st_mtime_ns for p in stopped_run.rglob("*")} == before
+    assert (moved / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()
+    assert _scalar_logs(moved)["eval/return"] == _scalar_logs(full)["eval/return"]
+
+
+def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_one(stopped_run, tmp_path):
+    full = tmp_path / "full"
+    train(compose(TINY + ["seed=3"]), run_dir=full)
+    run = tmp_path / "rpf_seed3"
+    shutil.copytree(stopped_run, run)
+    obs = run / "checkpoint" / "step_000000000400" / "replay" / "storage" / "observation.memmap"
+    obs.write_bytes(b"\0" * obs.stat().st_size)  # zeroed: same size, wrong content
+    with pytest.warns(RuntimeWarning, match=r"observation\.memmap has changed.*resuming from .*step_000000000200"):
+        train(compose(TINY + ["seed=3"]), run_dir=run)
+    assert (run / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()
+
+
+def test_a_second_run_in_a_busy_folder_refuses_at_once(tmp_path):
+    first = Trainer(to_config(compose(TINY)), tmp_path)
+    with pytest.raises(RunFolderBusy, match="in use by process"):
+        Trainer(to_config(compose(TINY)), tmp_path)
+    first.lock.release()
+    Trainer(to_config(compose(TINY)), tmp_path).lock.release()
+
+
+def test_a_diverging_run_stops_naming_the_step(tmp_path):
+    with pytest.raises(FloatingPointError, match=r"non-finite loss nan at step \d+"):
+        train(compose(TINY + ["agent.lr=1e30"]), run_dir=tmp_path)
 
 
 def test_resume_refuses_a_checkpoint_of_another_agent(tmp_path):
     train(compose(TINY + ["training.stop_after_steps=200"]), run_dir=tmp_path)
-    with pytest.raises(ValueError, match=r"agent\.prior_scale=3\.0 differs"):
+    with pytest.raises(ResumeError, match=r"agent\.prior_scale=3\.0 differs"):
         train(compose(TINY + ["agent.prior_scale=3.0"]), run_dir=tmp_path)
 
 

@@ -547,3 +547,50 @@ def test_packed_cache_is_not_pickled_and_is_rebuilt():
     assert packed_cache_of(b) is None
     assert_same_batch(a.sample(), b.sample())
     assert packed_cache_of(b).usable
+
+
+class _RunsCode:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        from pathlib import Path
+
+        return (Path.touch, (Path(self.marker),))
+
+
+def _dumped(tmp_path):
+    rb = BootstrapReplayBuffer(capacity=300, num_members=3, batch_size=8, seed=9)
+    rb.extend(transitions(200))
+    rb.dumps(tmp_path / "rb")
+    return tmp_path / "rb"
+
+
+def test_dumps_writes_no_pickle_and_loads_refuses_one_without_unpickling(tmp_path):
+    import pickle
+
+    path = _dumped(tmp_path)
+    assert not [p for p in path.rglob("*") if p.suffix in (".pkl", ".pickle")]
+    marker = tmp_path / "ran"
+    with open(path / "prefetch.pkl", "wb") as f:
+        pickle.dump(_RunsCode(marker), f)
+    fresh = BootstrapReplayBuffer(capacity=300, num_members=3, batch_size=8, seed=1)
+    with pytest.raises(ValueError, match="prefetch.pkl"):
+        fresh.loads(path)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("change", ["truncate", "pad", "delete"])
+def test_loads_names_a_replay_memmap_of_the_wrong_size(tmp_path, change):
+    path = _dumped(tmp_path)
+    obs = path / "storage" / "observation.memmap"
+    data = obs.read_bytes()
+    if change == "truncate":
+        obs.write_bytes(data[: len(data) // 2])
+    elif change == "pad":
+        obs.write_bytes(data + b"\0" * 8)
+    else:
+        obs.unlink()
+    fresh = BootstrapReplayBuffer(capacity=300, num_members=3, batch_size=8, seed=1)
+    with pytest.raises(ValueError, match=r"observation\.memmap has .* needs 32400 bytes"):
+        fresh.loads(path)

@@ -4,6 +4,7 @@ import csv
 import json
 import math
 import os
+import re
 import runpy
 import subprocess
 import sys
@@ -183,3 +184,26 @@ def test_empty_folder_is_a_clear_error(tmp_path):
     r = subprocess.run([sys.executable, str(SCRIPT), str(empty)], capture_output=True, text=True, env=env,
                        timeout=60)
     assert r.returncode != 0 and "no runs in" in r.stderr
+
+
+@pytest.mark.parametrize("content, reason", [
+    (b"\xff\xfe\x00garbage\x81" * 50, "not a readable CSV"),
+    (b"loss,x\n1,2\n", "no 'step' column"),
+    (b"step,eval/return\nabc,1\n", "line 2: the step is not a number"),
+    (b"step,eval/return\n0,1,2,3\n", "more fields than its header"),
+])
+def test_a_broken_metrics_csv_is_named_with_the_reason(tmp_path, content, reason):
+    run = tmp_path / "sweep" / "rpf_seed0"
+    run.mkdir(parents=True)
+    (run / "metrics.csv").write_bytes(content)
+    with pytest.warns(UserWarning, match="broken"), pytest.raises(ValueError, match=re.escape(reason)):
+        load_sweep(tmp_path / "sweep")
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path / "sweep")], capture_output=True, text=True,
+                       env=env, timeout=60)
+    assert r.returncode != 0 and "metrics.csv: broken" in r.stderr and "no runs in" not in r.stderr
+
+
+def test_a_min_step_above_every_run_says_so(sweep_dir):
+    with pytest.warns(UserWarning), pytest.raises(ValueError, match=r"no usable runs .* at step 200000 < 999999"):
+        load_sweep(sweep_dir, min_step=999_999)

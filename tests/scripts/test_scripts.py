@@ -1,6 +1,8 @@
 """Smoke tests of the entry scripts: train (single run and joblib multirun), evaluate, bench dispatch."""
 
 import json
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -34,12 +36,82 @@ def test_train_script_writes_a_run_folder(trained_run):
     assert (trained_run / ".hydra" / "config.yaml").exists()
 
 
-def test_train_script_rejects_bad_values_before_training(tmp_path):
-    proc = subprocess.run([sys.executable, "scripts/train.py", *TINY, "agent.p_add=0", f"hydra.run.dir={tmp_path}"],
+@pytest.mark.parametrize("override, message", [
+    ("agent.p_add=0", "agent.p_add=0"),
+    ("+agent.foo=1", "agent.foo is not a key of agent"),
+])
+def test_train_script_rejects_bad_values_before_training_and_leaves_no_folder(tmp_path, override, message):
+    run = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "scripts/train.py", *TINY, override, f"hydra.run.dir={run}"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
-    assert "agent.p_add=0" in proc.stderr + proc.stdout
-    assert not (tmp_path / "metrics.csv").exists()
+    assert f"error: {message}" in proc.stderr and "Traceback" not in proc.stderr
+    assert not run.exists()
+
+
+def test_train_script_refuses_a_misspelt_experiment(tmp_path):
+    proc = subprocess.run([sys.executable, "scripts/train.py", "experiment=qiuck", "--cfg", "job"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "experiment/qiuck" in proc.stderr + proc.stdout
+
+
+def test_train_script_refusing_a_resume_keeps_the_folder(trained_run, tmp_path):
+    run = tmp_path / "rpf_seed1"
+    shutil.copytree(trained_run, run)
+    proc = subprocess.run([sys.executable, "scripts/train.py", *TINY, "seed=2", f"hydra.run.dir={run}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "error: seed=2 differs from the checkpoint's 1" in proc.stderr
+    assert (run / "metrics.csv").read_bytes() == (trained_run / "metrics.csv").read_bytes()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--speeds", "12", "-3"], "--speeds -3.0 must be a finite speed > 0"),
+    (["--speeds", "nan"], "--speeds nan must be"),
+    (["--gif-speed", "0", "--gif", "{tmp}/a.gif"], "--gif-speed=0.0 must be"),
+    (["--gif-speed", "12"], "--gif-speed needs --gif"),
+    (["--gif", "{tmp}/a.png"], "must name a .gif file"),
+    (["--gif", "{tmp}/no/such/dir/a.gif"], "cannot write there"),
+    (["--episode", "-1"], "--episode=-1 must be >= 0"),
+    (["--episode", "4", "--gif", "{tmp}/a.gif"], "--episode=4 is outside the 4 test episodes"),
+])
+def test_evaluate_script_checks_its_arguments_before_evaluating(trained_run, tmp_path, args, message, monkeypatch):
+    evaluate = _script("evaluate")
+    monkeypatch.setattr(evaluate, "evaluate_agent", _not_called)
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match=re.escape(message)):
+        evaluate.main([str(trained_run), "--episodes", "4", "--out", str(out), *[a.format(tmp=tmp_path) for a in args]])
+
+
+def _script(name):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"_script_{name}", ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _not_called(*a, **k):  # pragma: no cover - reaching it is the failure
+    raise AssertionError("the evaluation ran before the arguments were checked")
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda d: None, "agent.pt: no such agent file"),
+    (lambda d: (d / "agent.pt").write_bytes(b""), "agent.pt is empty"),
+    (lambda d: (d / "agent.pt").write_bytes(b"\x80\x02garbage" * 30), "agent.pt is not an agent file"),
+])
+def test_evaluate_script_names_a_bad_agent_file_in_one_line(tmp_path, make, message):
+    make(tmp_path)
+    with pytest.raises(SystemExit, match=re.escape(message)) as info:
+        _script("evaluate").main([str(tmp_path)])
+    assert "\n" not in str(info.value.code)
+
+
+def test_evaluate_script_on_a_random_agent_file_exits_without_a_traceback(tmp_path):
+    (tmp_path / "agent.pt").write_bytes(b"\x80\x02garbage" * 30)
+    proc = subprocess.run([sys.executable, "scripts/evaluate.py", str(tmp_path)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode != 0 and "agent.pt is not an agent file" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_evaluate_script_on_a_tiny_run(trained_run, tmp_path):
