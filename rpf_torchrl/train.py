@@ -11,11 +11,15 @@ A run folder holds:
 * ``train_log.csv`` — one row per ``logger.log_interval`` steps (``train/`` and ``time/`` metrics);
 * ``agent.pt`` — the networks only (small), with the config, for :mod:`rpf_torchrl.evaluation`;
 * ``checkpoint/`` — everything needed to resume exactly (networks, target, optimiser, replay buffer,
-  counters, every RNG, the environments' state and the collector's current step);
-* the TorchRL logger's own files under ``logs/``.
+  counters, every RNG, the environments' state and the collector's current step), as versioned folders
+  and an atomic pointer (:class:`~rpf_torchrl.checkpoint.CheckpointStore`: tensors + JSON, no pickle);
+* the TorchRL logger's own files under ``logs/`` (always relative to the run folder);
+* ``.lock`` — held while a run trains in the folder (a second run refuses).
 
 Every RNG of a run is seeded in :func:`seed_everything`; the same config and seed give the same numbers,
-and a run killed after a checkpoint and resumed ends with the same metrics as one that was not.
+and a run killed at any instant and resumed ends with the same metrics as one that was not. A resume
+refuses a checkpoint written with another config (all keys but
+:data:`~rpf_torchrl.checkpoint.RESUMABLE_KEYS`), and a non-finite loss or weight stops the run.
 """
 
 from __future__ import annotations
