@@ -111,7 +111,7 @@ def test_random_api_sequences_keep_observations_valid_and_refusals_harmless(batc
             nxt = out["next"]
             _check_outputs(nxt, batch)
             assert bool(torch.isfinite(nxt["reward"]).all())
-            assert bool((nxt["reward"].abs() <= 1 + 1e-4).all())
+            assert bool((nxt["reward"] <= 1).all())  # +1 at the goal minus a jerk penalty >= 0 (unbounded below: fallback)
             assert not bool((nxt["terminated"] & nxt["truncated"]).any())  # a timeout never terminates
             assert torch.equal(nxt["done"], nxt["terminated"] | nxt["truncated"])
             done = nxt["done"]
