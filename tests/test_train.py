@@ -189,3 +189,15 @@ def test_tensorboard_logger_without_the_package_fails_before_training(tmp_path, 
     with pytest.raises(ImportError, match="tensorboard"):
         train(compose(TINY + ["logger=tensorboard"]), run_dir=tmp_path)
     assert not (tmp_path / "metrics.csv").exists()
+
+
+@pytest.mark.parametrize("content", [b"", b"\x8a\x0b" * 500])
+def test_corrupt_state_files_in_every_version_name_the_file(stopped_run, tmp_path, content):
+    from rpf_torchrl.checkpoint import CheckpointError
+
+    run = tmp_path / "rpf_seed3"
+    shutil.copytree(stopped_run, run)
+    for version in (run / "checkpoint").glob("step_*"):
+        (version / "tensors.pt").write_bytes(content)
+    with pytest.raises(CheckpointError, match=r"no usable checkpoint in .*step_000000000400/tensors\.pt has"):
+        train(compose(TINY + ["seed=3"]), run_dir=run)

@@ -3,7 +3,7 @@ defaults:
   - base_training          # the schema (rpf_torchrl.config.TrainingConfig)
   - _self_
 
-total_steps: 3000000       # environment steps (decisions) of the run
+total_steps: 3000000       # environment steps (decisions) of the run (a multiple of num_envs*steps_per_collect)
 num_envs: 1                # environments stepped together by the collector (the paper: 1)
 steps_per_collect: 50      # steps per environment in one collector batch
 learning_starts: 50000     # no update before this many steps (N_start)
