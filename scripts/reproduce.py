@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from rpf_torchrl.evaluation import AgentFileError
 from rpf_torchrl.reproduce import evaluate_runs, summarize
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,11 +43,14 @@ def main(argv=None):
         cmd += a.overrides
         print(" ".join(cmd), flush=True)
         raise SystemExit(subprocess.call(cmd, cwd=ROOT))
-    if a.stage == "evaluate":
-        evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step, force=a.force)
-    else:
-        summary = summarize(a.sweep_dir, a.out, min_step=a.min_step)
-        print(f"wrote {a.out}/summary.json (scale: {summary['scale']})")
+    try:
+        if a.stage == "evaluate":
+            evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step, force=a.force)
+        else:
+            summary = summarize(a.sweep_dir, a.out, min_step=a.min_step)
+            print(f"wrote {a.out}/summary.json (scale: {summary['scale']})")
+    except AgentFileError as e:  # a broken agent.pt in the sweep: one line naming it
+        raise SystemExit(f"error: {e}") from None
 
 
 if __name__ == "__main__":

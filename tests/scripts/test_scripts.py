@@ -180,3 +180,11 @@ def test_a_killed_run_resumes_to_the_same_metrics(tmp_path):
 def test_bench_rejects_unknown_suite():
     proc = subprocess.run([sys.executable, "scripts/bench.py", "nope"], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode != 0 and "usage" in proc.stderr + proc.stdout
+
+
+def test_reproduce_script_names_a_broken_agent_file_of_the_sweep(tmp_path):
+    run = tmp_path / "sweep" / "rpf_seed0"
+    run.mkdir(parents=True)
+    (run / "agent.pt").write_bytes(b"")
+    with pytest.raises(SystemExit, match=re.escape(f"{run / 'agent.pt'} is empty")):
+        _script("reproduce").main(["evaluate", "--sweep-dir", str(tmp_path / "sweep"), "--min-step", "5"])
