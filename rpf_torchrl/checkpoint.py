@@ -95,7 +95,7 @@ def _encode(obj: Any, tensors: dict[str, torch.Tensor], where: str) -> Any:
     if isinstance(obj, list):
         return [_encode(v, tensors, f"{where}[{i}]") for i, v in enumerate(obj)]
     if isinstance(obj, dict):
-        plain = all(isinstance(k, str) for k in obj) and not (len(obj) == 1 and next(iter(obj)).startswith("__"))
+        plain = all(isinstance(k, str) and not k.startswith("__") for k in obj)  # else it could read as a tag
         if plain:
             return {k: _encode(v, tensors, f"{where}/{k}") for k, v in obj.items()}
         return {"__items__": [[_encode(k, tensors, where), _encode(v, tensors, f"{where}/{k}")]

@@ -55,6 +55,8 @@ def test_state_round_trips_tensors_rngs_and_odd_keys(tmp_path):
         "floats": [math_inf := float("inf"), -math_inf, 0.1, 1e-300],
         "nan": float("nan"),
         "marker_like": {"__tensor__": "not a tensor", "other": 1},
+        "tag_like": {"__ndarray__": [1], "dtype": "int64"},
+        "tag_like_2": {"__tuple__": [1, 2]},
         "rows": [{"step": 0, "eval/return": 0.25}],
         "none": None,
         "flag": True,
@@ -67,6 +69,7 @@ def test_state_round_trips_tensors_rngs_and_odd_keys(tmp_path):
     assert got["carrier"].batch_size == torch.Size([2])
     assert got["floats"] == state["floats"] and got["nan"] != got["nan"]
     assert got["marker_like"] == state["marker_like"] and got["rows"] == state["rows"]
+    assert got["tag_like"] == state["tag_like"] and got["tag_like_2"] == state["tag_like_2"]
     assert got["none"] is None and got["flag"] is True
     # the RNG states restore exactly
     expected_np, expected_py = np.random.rand(3), random.random()
