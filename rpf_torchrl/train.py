@@ -343,6 +343,7 @@ class Trainer:
 
     def evaluate(self) -> dict[str, float]:
         """Evaluate the current greedy policy on the fixed test set (no confidence criterion)."""
+        check_finite_network(self.net, step=self.steps)  # NaN weights would give NaN Q-values and c_v
         metrics = self.test_set.evaluate(self.net, cv_safe=math.inf)
         row = {"step": self.steps, **{f"eval/{k}": v for k, v in metrics.items()}}
         self.eval_rows.append(row)
@@ -356,8 +357,6 @@ class Trainer:
             loss_td = update_step(self.buffer, self.loss, self.optim, self.updater)
             self.updates += 1
             check_finite_loss(loss_td["loss"], step=self.steps, update=self.updates)
-        if n:
-            check_finite_network(self.net, step=self.steps)
         if n:
             self._window["loss"].append(float(loss_td["loss"].detach()))
 

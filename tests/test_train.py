@@ -201,3 +201,18 @@ def test_corrupt_state_files_in_every_version_name_the_file(stopped_run, tmp_pat
         (version / "tensors.pt").write_bytes(content)
     with pytest.raises(CheckpointError, match=r"no usable checkpoint in .*step_000000000400/tensors\.pt has"):
         train(compose(TINY + ["seed=3"]), run_dir=run)
+
+
+def test_non_finite_weights_or_loss_are_named_with_the_step():
+    from rpf_torchrl.train import check_finite_loss, check_finite_network, make_network
+
+    net = make_network(to_config(compose(TINY)).agent)
+    check_finite_network(net, step=3)
+    name, p = next(iter(net.named_parameters()))
+    with torch.no_grad():
+        p.view(-1)[0] = float("inf")
+    with pytest.raises(FloatingPointError, match=rf"non-finite weights \({re.escape(name)}\) at step 3"):
+        check_finite_network(net, step=3)
+    check_finite_loss(torch.tensor(1.5), step=4, update=2)
+    with pytest.raises(FloatingPointError, match=r"non-finite loss inf at step 4 \(update 2\)"):
+        check_finite_loss(torch.tensor(float("inf")), step=4, update=2)
