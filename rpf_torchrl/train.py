@@ -15,11 +15,15 @@ A run folder holds:
 * ``train_log.csv`` — one row per ``logger.log_interval`` steps (``train/`` and ``time/`` metrics);
 * ``agent.pt`` — the networks only (small), with the config, for :mod:`rpf_torchrl.evaluation`;
 * ``checkpoint/`` — everything needed to resume exactly (networks, target, optimiser, replay buffer,
-  counters, every RNG, the environments' state and the collector's current step);
-* the TorchRL logger's own files under ``logs/``.
+  counters, every RNG, the environments' state and the collector's current step), as versioned folders
+  and an atomic pointer (:class:`~rpf_torchrl.checkpoint.CheckpointStore`: tensors + JSON, no pickle);
+* the TorchRL logger's own files under ``logs/`` (always relative to the run folder);
+* ``.lock`` — held while a run trains in the folder (a second run refuses).
 
 Every RNG of a run is seeded in :func:`seed_everything`; the same config and seed give the same numbers,
-and a run killed after a checkpoint and resumed ends with the same metrics as one that was not.
+and a run killed at any instant and resumed ends with the same metrics as one that was not. A resume
+refuses a checkpoint written with another config (all keys but
+:data:`~rpf_torchrl.checkpoint.RESUMABLE_KEYS`), and a non-finite loss or weight stops the run.
 """
 
 from __future__ import annotations
@@ -30,7 +34,6 @@ import logging
 import math
 import os
 import random
-import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -47,6 +50,16 @@ from torchrl.modules import EGreedyModule
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
+from rpf_torchrl.checkpoint import (
+    CheckpointError,
+    CheckpointStore,
+    ResumeError,
+    RunLock,
+    check_resume_config,
+    load_state,
+    restore_csv_scalars,
+    save_state,
+)
 from rpf_torchrl.config import AgentConfig, Config, run_name, to_config
 from rpf_torchrl.data import BootstrapReplayBuffer
 from rpf_torchrl.envs import IntersectionEnv
@@ -207,6 +220,21 @@ def single_run_config(cfg: Config, seed: int) -> Config:
     return dataclasses.replace(cfg, seed=seed, training=dataclasses.replace(cfg.training, seeds=None))
 
 
+def check_finite_loss(loss: torch.Tensor, *, step: int, update: int) -> None:
+    """Stop training on a NaN or infinite loss, naming the step (a diverged run must not exit 0)."""
+    if not bool(torch.isfinite(loss).all()):
+        raise FloatingPointError(f"non-finite loss {float(loss)} at step {step} (update {update}): training "
+                                 "diverged; lower agent.lr or check the config")
+
+
+def check_finite_network(net: torch.nn.Module, *, step: int) -> None:
+    """Stop training when a weight (hence a Q-value) became NaN or infinite, naming the step."""
+    for name, p in net.named_parameters():
+        if not bool(torch.isfinite(p).all()):
+            raise FloatingPointError(f"non-finite weights ({name}) at step {step}: the Q-values are not finite; "
+                                     "training diverged, lower agent.lr or check the config")
+
+
 def save_agent(path: Path, net: EnsembleQNetwork, cfg: Config, step: int) -> None:
     """Write the networks only (and the config that built them), atomically."""
     tmp = path.with_suffix(".tmp")
@@ -254,8 +282,15 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.seeds = cfg.seeds
         self.dirs = seed_dirs(cfg, self.run_dir)
-        for d in self.dirs:
-            d.mkdir(parents=True, exist_ok=True)
+        # a second run in any of these folders refuses here, before anything is built
+        self.locks: list[RunLock] = []
+        try:
+            for d in dict.fromkeys([self.run_dir, *self.dirs]):
+                d.mkdir(parents=True, exist_ok=True)
+                self.locks.append(RunLock(d).acquire())
+        except BaseException:
+            self._release_locks()
+            raise
         tcfg, acfg = cfg.training, cfg.agent
         S = len(self.seeds)
         torch.set_num_threads(tcfg.num_threads)
@@ -285,6 +320,11 @@ class Trainer:
         self.wall_time = 0.0
         self.loggers: list = []
         self._logger_states: list = [None] * S
+        self.checkpoints = [CheckpointStore(self.checkpoint_dir(i)) for i in range(S)]
+
+    def _release_locks(self) -> None:
+        for lock in self.locks:
+            lock.release()
 
     # ------------------------------------------------------------------ per-seed state
     def _seed_state(self, i: int) -> dict[str, Any]:
@@ -309,7 +349,9 @@ class Trainer:
             "train_rows": self.train_rows[i],
             "window": self._windows[i],
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
-            "logger": self.loggers[i].state_dict() if self.loggers and self.loggers[i] is not None else None,
+            # the logger's counters and rows; its folder is always <run folder>/logs (not stored: a run folder moves)
+            "logger": ({k: v for k, v in self.loggers[i].state_dict().items() if k != "log_dir"}
+                       if self.loggers and self.loggers[i] is not None else None),
             "config": asdict(single_run_config(self.cfg, self.seeds[i])),
         }
         member = self._member_sampler()
@@ -363,51 +405,54 @@ class Trainer:
         return self.dirs[i] / "checkpoint"
 
     def save_checkpoint(self) -> None:
-        """Write every seed's checkpoint atomically: build it aside, then swap folders."""
-        for i, d in enumerate(self.dirs):
-            tmp, old = d / "checkpoint.tmp", d / "checkpoint.old"
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp.mkdir()
-            torch.save(self._seed_state(i), tmp / "state.pt")
-            self.buffers[i].dumps(tmp / "replay")
-            if self.checkpoint_dir(i).exists():
-                os.replace(self.checkpoint_dir(i), old)
-            os.replace(tmp, self.checkpoint_dir(i))
-            shutil.rmtree(old, ignore_errors=True)
+        """Write a new checkpoint version of every seed (tensors + JSON, sealed with checksums) and publish
+        each atomically; see :class:`~rpf_torchrl.checkpoint.CheckpointStore`."""
+        for i, store in enumerate(self.checkpoints):
+            def write(folder: Path, i: int = i) -> None:
+                save_state(self._seed_state(i), folder)
+                self.buffers[i].dumps(folder / "replay")
+
+            store.save(self.steps, write)
 
     def load_checkpoint(self) -> bool:
-        """Restore every seed from its ``checkpoint/`` (or a half-swapped ``checkpoint.old/``); False if
-        no seed has one. Every seed must have one, of the same step, written by the same config."""
-        found = []
-        for i, d in enumerate(self.dirs):
-            ckpt = self.checkpoint_dir(i)
-            if not (ckpt / "state.pt").exists():
-                ckpt = d / "checkpoint.old"
-            found.append(ckpt if (ckpt / "state.pt").exists() else None)
+        """Restore every seed from the newest valid checkpoint in its folder (falling back, with a warning,
+        past a corrupt one); False if no seed has one. Every seed must have one, of the same step, written
+        with the same config (all but ``RESUMABLE_KEYS``)."""
+        found = [store.load(load_state) for store in self.checkpoints]
         if not any(found):
             return False
-        missing = [str(d) for d, c in zip(self.dirs, found) if c is None]
+        missing = [str(d) for d, f in zip(self.dirs, found) if f is None]
         if missing:
-            raise ValueError(f"no checkpoint in {', '.join(missing)} while the population's other seeds have one; "
-                             "use another run folder or training.resume=false")
-        states = [torch.load(c / "state.pt", weights_only=False) for c in found]
-        for i, (ckpt, state) in enumerate(zip(found, states)):
-            saved, want = state["config"], asdict(single_run_config(self.cfg, self.seeds[i]))
-            if any(saved[k] != want[k] for k in ("agent", "env", "seed")):
-                raise ValueError(
-                    f"the checkpoint in {ckpt} was written by a different agent/env config or seed; "
-                    "use another run folder or training.resume=false"
-                )
+            raise ResumeError(f"no checkpoint in {', '.join(missing)} while the population's other seeds have one; "
+                              "use another run folder or training.resume=false")
+        states = [state for state, _ in found]
+        for i, (state, ckpt) in enumerate(found):
+            check_resume_config(state["config"], asdict(single_run_config(self.cfg, self.seeds[i])), source=ckpt)
+            steps = state["counters"]["steps"]
+            if self.cfg.training.total_steps < steps:
+                raise ResumeError(f"training.total_steps={self.cfg.training.total_steps} is below the step of the "
+                                  f"checkpoint in {ckpt} ({steps}): raise it, or use training.resume=false")
         steps = {s["counters"]["steps"] for s in states}
         if len(steps) != 1:
-            raise ValueError(f"the population's checkpoints are at different steps {sorted(steps)}: {found}")
+            raise ResumeError(f"the population's checkpoints are at different steps {sorted(steps)}: "
+                              f"{', '.join(str(c) for _, c in found)}")
         self._load_seed_states(states)
-        for buffer, ckpt in zip(self.buffers, found):
-            buffer.loads(ckpt / "replay")
+        for buffer, (_, ckpt) in zip(self.buffers, found):
+            try:
+                buffer.loads(ckpt / "replay")
+            except (ValueError, OSError, RuntimeError) as e:
+                raise CheckpointError(f"the replay memory in {ckpt / 'replay'} cannot be loaded: {e}") from None
+        # the files written after this checkpoint (by the run that was killed) are rewritten from it
+        for i, d in enumerate(self.dirs):
+            _write_csv_atomic(d / "metrics.csv", self.eval_rows[i])
+            if self.train_rows[i]:
+                _write_csv_atomic(d / "train_log.csv", self.train_rows[i])
         return True
 
     # ------------------------------------------------------------------ the loop
     def _make_logger(self, i: int, state: dict | None):
+        """Seed ``i``'s TorchRL logger, always under ``<run folder>/logs``. Resumed (``state``): its counters
+        are restored and the CSV files rewritten to the checkpoint's rows; fresh: stale CSV files are removed."""
         backend = self.cfg.logger.backend
         if backend == "none":
             return None
@@ -416,6 +461,10 @@ class Trainer:
 
             if importlib.util.find_spec("tensorboard") is None:
                 raise ImportError("logger=tensorboard needs the tensorboard package: pip install -e '.[tensorboard]'")
+        if backend == "csv":
+            restore_csv_scalars(self.dirs[i] / "logs", (state or {}).get("local", {}).get("scalars", {}))
+        if state is not None:
+            state = {**state, "log_dir": str(self.dirs[i]), "exp_name": "logs"}
         return get_logger(backend, logger_name=str(self.dirs[i]), experiment_name="logs", state_dict=state)
 
     def _log(self, i: int, row: dict[str, Any]) -> None:
@@ -427,6 +476,7 @@ class Trainer:
 
     def evaluate(self) -> list[dict[str, float]]:
         """Evaluate each seed's current greedy policy on the fixed test set (no confidence criterion)."""
+        check_finite_network(self.net, step=self.steps)  # NaN weights would give NaN Q-values and c_v
         rows = []
         for i, d in enumerate(self.dirs):
             net = self.net.agent(i)
@@ -466,6 +516,7 @@ class Trainer:
         for _ in range(n):
             loss_td = update_step(self._sample(), self.loss, self.optim, self.updater)
             self.updates += 1
+            check_finite_loss(loss_td["loss"], step=self.steps, update=self.updates)
         if loss_td is not None:
             per_seed = loss_td["loss_per_member"].view(len(self.seeds), -1).sum(1).tolist()
             for w, v in zip(self._windows, per_seed):
@@ -511,6 +562,12 @@ class Trainer:
         """Train to ``training.total_steps``; returns the last evaluation's metrics (a list, one per seed,
         for a population)."""
         tcfg, ecfg = self.cfg.training, self.cfg.evaluation
+        try:
+            return self._run(tcfg, ecfg)
+        finally:
+            self._release_locks()
+
+    def _run(self, tcfg, ecfg) -> list[dict[str, Any]] | dict[str, Any]:
         resumed = tcfg.resume and self.load_checkpoint()
         if resumed:  # under Hydra this line lands in the run folder's <job name>.log (train.log)
             log.info("resumed from the checkpoint at step %d of %d", self.steps, tcfg.total_steps)

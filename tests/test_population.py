@@ -42,7 +42,7 @@ def test_each_seed_of_a_population_is_bitwise_the_seed_trained_alone(agent, tmp_
         # the seed's agent.pt and checkpoint are a single run's: config of seed `seed`, no population
         cfg = torch.load(member / "agent.pt", weights_only=False)["config"]
         assert cfg["seed"] == seed and cfg["training"]["seeds"] is None
-        assert (member / "checkpoint" / "state.pt").exists() and (member / "train_log.csv").exists()
+        assert (member / "checkpoint" / "LATEST").exists() and (member / "train_log.csv").exists()
     # the seeds' runs differ from each other (independent agents, not copies)
     assert _bytes(tmp_path / "pop" / f"{agent}_seed3" / "metrics.csv") != _bytes(
         tmp_path / "pop" / f"{agent}_seed4" / "metrics.csv")
