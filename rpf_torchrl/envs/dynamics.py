@@ -348,19 +348,21 @@ def decision_step(
         v_new = v_raw.clamp_min(0.0)
         # a vehicle that comes to / stays at rest realises no negative acceleration: its acceleration
         # is 0 (a braking command holds it), and the step's change is not charged as jerk
-        at_rest = v_raw <= 0.0
-        a = torch.where(at_rest, zero_t, a_cmd)
+        a = torch.where(v_raw > 0.0, a_cmd, zero_t)
         p = torch.sub(p, v + v_new, alpha=half_dt)
         v = v_new
         pos_l.append(p)
         vel_l.append(v)
         acc_l.append(a)
-        da_l.append(torch.where(at_rest, zero_t, da))
+        da_l.append(da)
 
     P = torch.stack(pos_l, 1)  # [B, S+1, V]; index 0 = state before the step
     coll, goal, before, k = events(P, ep, c, live, n_sub, n_sub_B)
-    reward = reward_of(coll, goal, torch.stack(da_l, 1)[:, :, 0], before, live, c.pen_coef)
-    H = torch.cat([P, torch.stack(vel_l, 1), torch.stack(acc_l, 1)], 2)
+    Vh = torch.stack(vel_l, 1)
+    # steps that end at rest (speed 0) are not charged: that is where the step's speed was clamped
+    moving = Vh[:, 1:, 0] > 0.0
+    reward = reward_of(coll, goal, torch.stack(da_l, 1)[:, :, 0], before & moving, live, c.pen_coef)
+    H = torch.cat([P, Vh, torch.stack(acc_l, 1)], 2)
     Hk = H.gather(1, k.unsqueeze(2).expand(B, 1, 3 * V)).squeeze(1)
     pos_f, vel_f, acc_f = Hk.split(V, 1)
     vel_f = vel_f.contiguous()  # contiguous state (stable strides: no torch.compile recompiles)
