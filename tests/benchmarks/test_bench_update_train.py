@@ -19,7 +19,7 @@ def test_train_benchmark_smoke(capsys):
 def test_sweep_benchmark_smoke(capsys):
     from rpf_torchrl.benchmarks import sweep as bench_sweep
 
-    out = bench_sweep.main(["--seeds", "2", "--steps", "40", "--warmup", "40", "--eval-episodes", "2"])
+    out = bench_sweep.main(["--seeds", "2", "--steps", "100", "--warmup", "100", "--eval-episodes", "2"])
     assert set(out["rpf"]) == {"population", "separate", "eval_s"} and out["rpf"]["population"] > 0
     text = capsys.readouterr().out
     assert "population / separate" in text and "projected paper sweep" in text

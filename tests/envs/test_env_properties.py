@@ -30,7 +30,8 @@ def _check_outputs(td: TensorDict, batch: int) -> None:
     assert obs.shape == (batch, 27) and obs.dtype == torch.float32
     assert bool(torch.isfinite(obs).all())
     assert bool((obs.abs() <= 1).all()), obs.abs().max()
-    assert td["action_mask"].shape == (batch, 6) and td["action_mask"].dtype == torch.bool
+    assert td["action_mask"].shape == (batch, 7) and td["action_mask"].dtype == torch.bool
+    assert bool(td["action_mask"][:, 6].all())  # the fallback a_safe is always legal
 
 
 def _illegal_action(kind: str, td: TensorDict, batch: int):
@@ -61,6 +62,8 @@ def _copy(x):
         return x.clone()
     if isinstance(x, dict):
         return {k: _copy(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_copy(v) for v in x)
     return x
 
 
@@ -69,6 +72,8 @@ def _same_state(a, b) -> bool:
         return isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and torch.equal(a, b)
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_same_state(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same_state(x, y) for x, y in zip(a, b))
     return a == b
 
 

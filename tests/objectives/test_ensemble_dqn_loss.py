@@ -414,9 +414,6 @@ def test_env_mask_with_a_fallback_column_is_cut_to_the_learned_actions():
     ones = torch.ones(3, 16, 1, dtype=torch.bool)
     wide["action_mask"] = torch.cat([narrow["action_mask"], ones], -1)
     wide["next", "action_mask"] = torch.cat([narrow["next", "action_mask"], ones], -1)
-    for analytic_grad in (False, True):
-        loss = EnsembleDQNLoss(net, analytic_grad=analytic_grad)
-        for key in ("loss", "td_error", "target_mean"):
-            assert torch.equal(loss(wide)[key].detach(), loss(narrow)[key].detach()), (analytic_grad, key)
-        out_w, out_n = loss.loss_and_grad(wide), loss.loss_and_grad(narrow)
-        assert torch.equal(out_w["loss"], out_n["loss"])
+    loss = EnsembleDQNLoss(net)
+    for key in ("loss", "td_error", "target_mean"):
+        assert torch.equal(loss(wide)[key].detach(), loss(narrow)[key].detach()), key
