@@ -300,9 +300,16 @@ class CheckpointStore:
         """Forget every version (a fresh run in this folder): they are removed at its first save."""
         self._kept = None
 
-    def load(self, read: Callable[[Path], Any]) -> tuple[Any, Path] | None:
+    @staticmethod
+    def step_of(folder: Path) -> int:
+        """The step of a version folder (``step_000000000400`` → 400)."""
+        return int(folder.name[len(PREFIX):])
+
+    def load(self, read: Callable[[Path], Any], *, max_step: int | None = None) -> tuple[Any, Path] | None:
         """``(read(folder), folder)`` for the pointed-to version, or for the newest other valid one if it is
-        corrupt (with a warning naming both); None if there is no checkpoint at all."""
+        corrupt (with a warning naming both); None if there is no checkpoint at all. With ``max_step``,
+        only versions at that step or earlier count (a population whose seeds were saved one after the
+        other resumes every seed at the step they all have)."""
         if self.legacy():
             raise CheckpointError(
                 f"{self.root / 'state.pt'} is a checkpoint of the old pickled layout, which is not loaded "
@@ -310,6 +317,8 @@ class CheckpointStore:
             )
         latest = self.latest()
         order = ([latest] if latest is not None else []) + [v for v in self.versions() if v != latest]
+        if max_step is not None:
+            order = [v for v in order if self.step_of(v) <= max_step]
         if not order:
             return None
         problems = []

@@ -35,6 +35,7 @@ import math
 import os
 import random
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -425,6 +426,17 @@ class Trainer:
         if missing:
             raise ResumeError(f"no checkpoint in {', '.join(missing)} while the population's other seeds have one; "
                               "use another run folder or training.resume=false")
+        steps = [state["counters"]["steps"] for state, _ in found]
+        if len(set(steps)) > 1:
+            # killed between two seeds' saves (they are written one after the other): every store keeps its
+            # previous version, so all seeds resume at the step they all have
+            common = min(steps)
+            warnings.warn(f"the population's newest checkpoints are at steps {steps} (a save was interrupted); "
+                          f"resuming every seed from step {common}", RuntimeWarning, stacklevel=2)
+            found = [store.load(load_state, max_step=common) for store in self.checkpoints]
+            if any(f is None for f in found):
+                raise ResumeError(f"the population's checkpoints are at steps {steps} and not every seed has "
+                                  f"one at step {common}: use another run folder or training.resume=false")
         states = [state for state, _ in found]
         for i, (state, ckpt) in enumerate(found):
             check_resume_config(state["config"], asdict(single_run_config(self.cfg, self.seeds[i])), source=ckpt)

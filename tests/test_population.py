@@ -146,3 +146,24 @@ def test_invalid_population_seeds_are_refused(seeds):
 def test_population_seed_equal_to_the_test_set_seed_is_refused():
     with pytest.raises(ValueError, match="evaluation.seed"):
         to_config(compose(["training.seeds=[0,20200920]"]))
+
+
+def test_a_population_killed_between_its_seeds_saves_resumes_from_the_common_step(tmp_path):
+    # the seeds' checkpoints are written one after the other: a kill in between leaves seed 0 one version
+    # ahead; the resume takes every seed from the step they all have (each store keeps its previous version)
+    import shutil
+
+    from rpf_torchrl.checkpoint import CheckpointStore
+
+    base = TINY + ["agent=dqn", "training.seeds=[0,1]"]
+    train(compose(base), run_dir=tmp_path / "full")
+    train(compose(base + ["training.stop_after_steps=450"]), run_dir=tmp_path / "killed")
+    store = CheckpointStore(tmp_path / "killed" / "dqn_seed1" / "checkpoint")
+    assert [CheckpointStore.step_of(v) for v in store.versions()] == [400, 200]
+    shutil.rmtree(store.versions()[0])  # seed 1's save at 400 never happened
+    (store.root / "LATEST").write_text(store.versions()[0].name + "\n")
+    with pytest.warns(RuntimeWarning, match="resuming every seed from step 200"):
+        train(compose(base), run_dir=tmp_path / "killed")
+    for seed in (0, 1):
+        name = f"dqn_seed{seed}"
+        assert _bytes(tmp_path / "full" / name / "metrics.csv") == _bytes(tmp_path / "killed" / name / "metrics.csv")
