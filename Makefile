@@ -35,7 +35,7 @@ train: setup
 test: setup
 	$(PY) -m pytest -q -n $(JOBS) --dist loadfile
 
-# Sweeps through the submitit (local) and Ray (local cluster) launchers: tests/distributed, ~5 min.
+# Sweeps through the submitit (local) and Ray (local cluster) launchers: tests/distributed, ~7 min.
 test-distributed: setup-distributed
 	$(PY) -m pytest -q -m distributed -p no:xdist tests/distributed
 

@@ -9,6 +9,11 @@ byte for byte with the one of an uninterrupted sweep (the ``uninterrupted`` fixt
 ``submitit_local``): the same config and seed give the same numbers whatever launched the job and
 however often it was killed, preempted or relaunched.
 
+Populations (``training.seeds=[0,1]``, one population per job: ``-m agent=rpf,dqn training.seeds=[0,1]``,
+2 jobs) are tested the same way against an uninterrupted population sweep, itself compared with the seeds
+trained alone: the folder layout, a SIGKILLed job resumed by a relaunch, a preempted (USR2) job requeued,
+a killed Ray worker retried; and a job killed while writing its seeds' checkpoints (a known failure).
+
 Jobs import the package from this checkout: the sweep's environment carries ``PYTHONPATH=<repo root>``
 and both launchers pass the environment on (submitit's local jobs are subprocesses, a local Ray
 cluster's workers are started by a raylet that inherits it); ``ray start`` for the existing-cluster test
@@ -35,8 +40,15 @@ SEEDS = (0, 1)
 RUNS = tuple(f"rpf_seed{s}" for s in SEEDS)  # hydra.sweep.subdir: <agent>_seed<seed>
 TOTAL = 1000
 STEPS = [0, 500, 1000]  # the rows of metrics.csv: step 0, every evaluation.interval, the end
-SWEEP = ["scripts/train.py", "-m", "training=debug", f"training.total_steps={TOTAL}", "evaluation.interval=500",
-         "evaluation.num_episodes=4", "logger.progress_bar=false", "seed=" + ",".join(map(str, SEEDS))]
+COMMON = ["scripts/train.py", "-m", "training=debug", f"training.total_steps={TOTAL}", "evaluation.interval=500",
+          "evaluation.num_episodes=4", "logger.progress_bar=false"]
+SWEEP = [*COMMON, "seed=" + ",".join(map(str, SEEDS))]
+# Populations (training.seeds): one population per job, 2 jobs. A job's folder is <agent>_seeds0-1/ (its
+# .hydra/ and train.log); it holds one ordinary run folder per seed, <agent>_seeds0-1/<agent>_seed<s>/.
+AGENTS = ("dqn", "rpf")
+POP_SWEEP = [*COMMON, "agent=" + ",".join(AGENTS), "training.seeds=[" + ",".join(map(str, SEEDS)) + "]"]
+POPS = {f"{a}_seeds" + "-".join(map(str, SEEDS)): tuple(f"{a}_seed{s}" for s in SEEDS) for a in AGENTS}
+MEMBERS = tuple(f"{pop}/{m}" for pop, members in POPS.items() for m in members)  # relative to the sweep dir
 SUBMITIT = ["hydra/launcher=submitit_local", "hydra.launcher.timeout_min=30"]
 
 
@@ -62,17 +74,18 @@ def _env() -> dict[str, str]:
     return env
 
 
-def sweep(sweep_dir: Path, *args: str, ok: bool = True, timeout: float = 600) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, *SWEEP, f"hydra.sweep.dir={sweep_dir}", *args], cwd=ROOT, env=_env(),
+def sweep(sweep_dir: Path, *args: str, ok: bool = True, timeout: float = 600,
+          base: list[str] = SWEEP) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, *base, f"hydra.sweep.dir={sweep_dir}", *args], cwd=ROOT, env=_env(),
                           capture_output=True, text=True, timeout=timeout)
     if ok:
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
 
 
-def start_sweep(sweep_dir: Path, *args: str) -> subprocess.Popen:
+def start_sweep(sweep_dir: Path, *args: str, base: list[str] = SWEEP) -> subprocess.Popen:
     log = open(sweep_dir.parent / f"{sweep_dir.name}.driver.log", "w")
-    return subprocess.Popen([sys.executable, *SWEEP, f"hydra.sweep.dir={sweep_dir}", *args], cwd=ROOT, env=_env(),
+    return subprocess.Popen([sys.executable, *base, f"hydra.sweep.dir={sweep_dir}", *args], cwd=ROOT, env=_env(),
                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -187,16 +200,18 @@ def test_submitit_local_stopped_sweep_resumes_when_launched_again(uninterrupted,
         assert (sweep_dir / run / "metrics.csv").read_bytes() == uninterrupted[run]
 
 
-def _submitit_task(sweep_dir: Path, seed: int) -> int:
-    """The pid of the process running the job of ``seed`` (submitit's task, a child of its controller)."""
+def _submitit_task(sweep_dir: Path, seed: int | None = None, agent: str | None = None) -> int:
+    """The pid of the process running the job of ``seed`` (or, in a population sweep, of ``agent``):
+    submitit's task, a child of its controller, found through the config the job printed."""
+    key = rf"^seed: {seed}$" if agent is None else rf"^agent:\n  name: {agent}$"
     for pid, cmd in processes().items():
         if "submitit.core._submit" in cmd and str(sweep_dir) in cmd:
             job_id = (Path(f"/proc/{pid}/environ").read_bytes().split(b"SUBMITIT_LOCAL_JOB_ID=")[1]
                       .split(b"\0")[0].decode())
             out = sweep_dir / ".submitit" / job_id / f"{job_id}_0_log.out"
-            if out.exists() and re.search(rf"^seed: {seed}$", out.read_text(), re.M):
+            if out.exists() and re.search(key, out.read_text(), re.M):
                 return pid
-    raise LookupError(f"no running job for seed {seed}")
+    raise LookupError(f"no running job for {key}")
 
 
 def _start_and_wait_for_a_checkpoint(sweep_dir: Path, *args: str) -> subprocess.Popen:
@@ -387,3 +402,179 @@ def test_slurm_launcher_config_asks_sbatch_for_what_the_readme_says(tmp_path):
                           timeout=300)
     assert "#SBATCH --cpus-per-task=4" in script.read_text().splitlines()
     assert not any(line.startswith("#SBATCH --partition") for line in script.read_text().splitlines())
+
+
+# ------------------------------------------------------------------------------------------- Populations
+# ``training.seeds=[0,1]``: one population per job (its seeds trained in lockstep in one process), 2 jobs
+# (rpf, dqn). Every seed's metrics.csv is compared byte for byte with an uninterrupted population sweep's
+# (``pop_uninterrupted``), which is itself compared with the seeds trained alone.
+
+
+def subdirs(path: Path) -> list[str]:
+    return sorted(p.name for p in path.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+def population_checkpointed(pop: Path) -> bool:
+    """Every seed of the population has a checkpoint, and none is being written."""
+    return all(has_checkpoint(pop / m) and not (pop / m / "checkpoint.tmp").exists() for m in POPS[pop.name])
+
+
+def signal_between_checkpoints(pops: list[Path], *signals: tuple[int, int]) -> None:
+    """Send each ``(pid, signal)`` once every population has a checkpoint, at a moment none is writing one.
+
+    A population writes its seeds' checkpoints one after the other; a job killed between two of them
+    leaves the seeds at different steps, which it cannot resume from (see
+    ``test_population_killed_while_writing_its_checkpoints_resumes``). The tests of the launchers kill
+    outside that window: the check comes right before the signals.
+    """
+    wait_for(lambda: all(population_checkpointed(p) for p in pops), what="a checkpoint of every population")
+    for pid, sig in signals:
+        os.kill(pid, sig)
+
+
+@pytest.fixture(scope="module")
+def pop_uninterrupted_sweep(tmp_path_factory) -> Path:
+    """The population sweep, uninterrupted, under submitit_local."""
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    sweep_dir = tmp_path_factory.mktemp("pop_uninterrupted") / "multirun"
+    sweep(sweep_dir, *SUBMITIT, base=POP_SWEEP)
+    return sweep_dir
+
+
+@pytest.fixture(scope="module")
+def pop_uninterrupted(pop_uninterrupted_sweep) -> dict[str, bytes]:
+    """The reference: every seed's metrics.csv after the uninterrupted population sweep."""
+    return {m: (pop_uninterrupted_sweep / m / "metrics.csv").read_bytes() for m in MEMBERS}
+
+
+def test_submitit_local_population_sweep_runs_one_population_per_job(pop_uninterrupted_sweep,
+                                                                     pop_uninterrupted, uninterrupted, tmp_path):
+    sweep_dir = pop_uninterrupted_sweep
+    assert subdirs(sweep_dir) == sorted(POPS)  # one folder per job: <agent>_seeds0-1
+    for pop, members in POPS.items():
+        assert subdirs(sweep_dir / pop) == sorted(members)  # one ordinary run folder per seed
+        assert (sweep_dir / pop / ".hydra" / "overrides.yaml").is_file()  # Hydra's files: the job's folder
+        assert resumed_at(sweep_dir / pop) == []  # the job's train.log: every population trained from scratch
+        for m in members:
+            run = sweep_dir / pop / m
+            assert steps_of(run) == STEPS
+            assert (run / "agent.pt").is_file() and has_checkpoint(run) and (run / "logs").is_dir()
+    jobs = sorted(p for p in (sweep_dir / ".submitit").iterdir() if p.name.isdigit())
+    assert len(jobs) == len(POPS)  # one submitit job per population, not per seed
+    assert all((job / f"{job.name}_0_result.pkl").is_file() for job in jobs)
+    assert len(set(pop_uninterrupted.values())) == len(MEMBERS)  # the agent and the seed matter
+    # each seed of a population is the seed trained alone in its own job: rpf's are the single-seed sweep's
+    # (the `uninterrupted` fixture), dqn's come from the same single-seed sweep with agent=dqn
+    alone = tmp_path / "alone"
+    sweep(alone, *SUBMITIT, "agent=dqn")
+    for s in SEEDS:
+        assert pop_uninterrupted[f"rpf_seeds0-1/rpf_seed{s}"] == uninterrupted[f"rpf_seed{s}"]
+        dqn_alone = (alone / f"dqn_seed{s}" / "metrics.csv").read_bytes()
+        assert pop_uninterrupted[f"dqn_seeds0-1/dqn_seed{s}"] == dqn_alone
+
+
+def test_submitit_local_population_jobs_killed_or_preempted_resume(pop_uninterrupted, tmp_path):
+    """Both population jobs interrupted after their first checkpoint: the rpf one SIGKILLed, the dqn one
+    preempted (USR2).
+
+    The preempted job is requeued by submitit and resumes from its seeds' checkpoints while the sweep goes
+    on; the killed one makes the sweep fail, and the same sweep launched again resumes it.
+    """
+    sweep_dir = tmp_path / "multirun"
+    killed, preempted = sweep_dir / "rpf_seeds0-1", sweep_dir / "dqn_seeds0-1"
+    driver = start_sweep(sweep_dir, *SUBMITIT, base=POP_SWEEP)
+    try:
+        wait_for(lambda: all(population_checkpointed(sweep_dir / p) for p in POPS) or driver.poll() is not None,
+                 what="a first checkpoint of every population")
+        assert driver.poll() is None, "the sweep ended before its first checkpoints"
+        kill, preempt = _submitit_task(sweep_dir, agent="rpf"), _submitit_task(sweep_dir, agent="dqn")
+        signal_between_checkpoints([killed, preempted], (kill, signal.SIGKILL), (preempt, signal.SIGUSR2))
+        assert driver.wait(timeout=300) != 0  # the sweep reports the lost job ...
+    finally:
+        if driver.poll() is None:
+            os.killpg(driver.pid, signal.SIGKILL)
+    assert_nothing_left(str(sweep_dir), timeout=300)  # ... and the requeued one finishes by itself
+    [at] = resumed_at(preempted)  # one requeue, from the population's checkpoints
+    assert 0 < at < TOTAL
+    job_log = next(p for p in (sweep_dir / ".submitit").glob("*/*_0_log.out") if "Requeued job" in p.read_text())
+    log = job_log.read_text()
+    assert "this job is preempted" in log and log.count("Starting with JobEnvironment") == 2
+    assert re.search(r"^agent:\n  name: dqn$", log, re.M)
+    for m in POPS[preempted.name]:
+        assert steps_of(preempted / m) == STEPS
+    for m in POPS[killed.name]:
+        assert TOTAL not in steps_of(killed / m)  # killed mid-run
+    assert resumed_at(killed) == []
+    sweep(sweep_dir, *SUBMITIT, base=POP_SWEEP)  # the same sweep again
+    [resumed] = resumed_at(killed)
+    assert 0 < resumed < TOTAL  # from its seeds' checkpoints, not from scratch
+    assert resumed_at(preempted) == [at, TOTAL]  # nothing left to do
+    for m in MEMBERS:
+        assert (sweep_dir / m / "metrics.csv").read_bytes() == pop_uninterrupted[m], m
+
+
+def test_ray_population_job_whose_worker_is_killed_is_retried_and_resumes(ray_installed, pop_uninterrupted,
+                                                                          no_ray_left, tmp_path):
+    """A Ray worker running a population killed mid-run: Ray retries the task, which resumes every seed from
+    its checkpoint. One CPU for the cluster, so the populations run one after the other."""
+    sweep_dir = tmp_path / "multirun"
+    args = [*ray_local(num_cpus=1), "+hydra.launcher.ray.remote.max_retries=1"]
+    driver = start_sweep(sweep_dir, *args, base=POP_SWEEP)
+    try:
+        wait_for(lambda: any(population_checkpointed(sweep_dir / p) for p in POPS) or driver.poll() is not None,
+                 what="a first checkpoint")
+        assert driver.poll() is None
+        [killed] = [sweep_dir / p for p in POPS if population_checkpointed(sweep_dir / p)]
+        [worker] = [p for p, c in processes().items() if c.startswith("ray::_run_job")]
+        signal_between_checkpoints([killed], (worker, signal.SIGKILL))
+        rc = driver.wait(timeout=300)
+    finally:
+        if driver.poll() is None:
+            os.killpg(driver.pid, signal.SIGTERM)
+            driver.wait(60)
+    assert rc == 0, (sweep_dir.parent / "multirun.driver.log").read_text()[-3000:]
+    assert subdirs(sweep_dir) == sorted(POPS)
+    [at] = resumed_at(killed)
+    assert 0 < at < TOTAL
+    [other] = [sweep_dir / p for p in POPS if sweep_dir / p != killed]
+    assert resumed_at(other) == []
+    for m in MEMBERS:
+        assert (sweep_dir / m / "metrics.csv").read_bytes() == pop_uninterrupted[m], m
+
+
+def test_population_killed_while_writing_its_checkpoints_resumes(pop_uninterrupted, tmp_path):
+    """What any launcher's kill (SIGKILL, node loss, a Ray worker killed, submitit's USR2 exit) can do to a
+    population job: land after seed 0's new checkpoint is in place and before seed 1's is.
+
+    The job (the rpf population of the sweep, run on its own) is killed as soon as seed 1's
+    ``checkpoint.tmp`` appears next to its previous checkpoint; then it is launched again.
+
+    Known to fail (an xfail, for that error only): ``Trainer.save_checkpoint`` writes and swaps the seeds'
+    checkpoints one after the other, so the relaunched job finds them at different steps and refuses them.
+    It passes once a population's checkpoints are made atomic as a whole.
+    """
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")  # the distributed extras, like the others
+    pop = tmp_path / "rpf_seeds0-1"
+    seeds = POP_SWEEP[-1]  # training.seeds=[0,1]
+    job = [sys.executable, "scripts/train.py", *COMMON[2:], "agent=rpf", seeds, f"hydra.run.dir={pop}"]
+    first, last = (pop / m for m in (POPS[pop.name][0], POPS[pop.name][-1]))
+    proc = subprocess.Popen(job, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    try:
+        while proc.poll() is None and not (has_checkpoint(last) and (last / "checkpoint.tmp").exists()):
+            time.sleep(0.002)  # the window lasts as long as one seed's checkpoint takes to write
+        if proc.poll() is not None:
+            pytest.skip("the job ended before the window was caught")
+        proc.kill()
+    finally:
+        proc.kill()
+        proc.wait(60)
+    assert TOTAL not in steps_of(first)
+    again = subprocess.run(job, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
+    if again.returncode != 0 and "the population's checkpoints are at different steps" in again.stderr:
+        pytest.xfail("killed between two seeds' checkpoints, the population cannot resume: "
+                     + re.search(r"ValueError: .*", again.stderr).group(0))
+    assert again.returncode == 0, again.stderr[-2000:]
+    [at] = resumed_at(pop)
+    assert 0 < at < TOTAL
+    for m in POPS[pop.name]:
+        assert (pop / m / "metrics.csv").read_bytes() == pop_uninterrupted[f"{pop.name}/{m}"], m
