@@ -69,7 +69,13 @@ class _KeyedModule(TensorDictModuleBase):
     def _mask_BA(self, tensordict: TensorDictBase, q_BA: Tensor) -> Tensor:
         if self.action_mask_key is None:
             return torch.ones(q_BA.shape, dtype=torch.bool, device=q_BA.device)
-        mask_BA = tensordict.get(self.action_mask_key)
+        mask_BA = tensordict.get(self.action_mask_key, None)
+        if mask_BA is None:
+            raise KeyError(
+                f"{type(self).__name__}: no {self.action_mask_key!r} in the input (keys: "
+                f"{sorted(map(str, tensordict.keys()))}); build the actor with action_mask_key=None for an env "
+                "without action masks (every action is then available), or remap the key with set_keys"
+            )
         if mask_BA.shape[-1] > q_BA.shape[-1]:
             # an env's mask may carry more columns than the learned actions (the intersection's
             # 7th, the fallback): the first A columns are the learned actions' mask

@@ -246,6 +246,19 @@ class EnsembleDQNLoss(LossModule):
             out = self.value_network(td)
         return out.get(self.tensor_keys.action_value)
 
+    def _next_action_mask(self, next_td: TensorDictBase) -> torch.Tensor | None:
+        """``("next", action_mask)`` if masking is on (a clear error when the batch has none), else None."""
+        if not self.use_action_mask:
+            return None
+        mask = next_td.get(self.tensor_keys.action_mask, None)
+        if mask is None:
+            raise KeyError(
+                f"EnsembleDQNLoss(use_action_mask=True) needs ('next', {self.tensor_keys.action_mask!r}) in the "
+                f"batch; it has {sorted(map(str, next_td.keys()))} under 'next' (pass use_action_mask=False for an "
+                "env without action masks, or remap the key with loss.set_keys(action_mask=...))"
+            )
+        return mask
+
     @staticmethod
     def _masked_argmax(q: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         if mask is None:
@@ -328,7 +341,7 @@ class EnsembleDQNLoss(LossModule):
             q_KMA = self._online(tensordict.select(*in_keys)).get(keys.action_value)
         q_sa_KM = self._gather_action(tensordict, q_KMA)
         with torch.no_grad():
-            mask = next_td.get(keys.action_mask) if self.use_action_mask else None
+            mask = self._next_action_mask(next_td)
             q_next_target = self._target_q(next_td.select(*in_keys))
             target_KM = self._td0_target(tensordict, q_next_online, q_next_target, mask)
         return q_sa_KM, target_KM
@@ -364,7 +377,7 @@ class EnsembleDQNLoss(LossModule):
             q_KMA = q_KMA + beta * p_KMA
         q_sa_KM = self._gather_action(tensordict, q_KMA)
         with torch.no_grad():
-            mask = next_td.get(self.tensor_keys.action_mask) if self.use_action_mask else None
+            mask = self._next_action_mask(next_td)
             target_KM = self._td0_target(tensordict, q_next_online, q_next_target, mask)
         return q_sa_KM, target_KM
 

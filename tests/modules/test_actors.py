@@ -367,3 +367,16 @@ def test_actors_read_the_learned_columns_of_a_wider_env_mask():
     idx = torch.zeros(500, dtype=torch.int64)
     th = make_thompson_actor(net)(TensorDict(observation=obs, action_mask=mask7, ensemble_index=idx, batch_size=[500]))
     assert set(th["action"].tolist()) <= {1, 4}
+
+
+def test_a_missing_mask_is_a_clear_error_and_no_mask_key_means_every_action():
+    from tensordict import TensorDict
+
+    from rpf_torchrl.modules import EnsembleQNetwork, make_thompson_actor
+
+    net = EnsembleQNetwork(num_members=2)
+    td = TensorDict(observation=torch.zeros(3, 27), ensemble_index=torch.zeros(3, dtype=torch.long), batch_size=[3])
+    with pytest.raises(KeyError, match="action_mask_key=None"):
+        make_thompson_actor(net)(td.clone())
+    out = make_thompson_actor(net, action_mask_key=None)(td.clone())
+    assert out["action"].shape == (3,) and bool(((out["action"] >= 0) & (out["action"] < 6)).all())

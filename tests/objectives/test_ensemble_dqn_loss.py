@@ -417,3 +417,11 @@ def test_env_mask_with_a_fallback_column_is_cut_to_the_learned_actions():
     loss = EnsembleDQNLoss(net)
     for key in ("loss", "td_error", "target_mean"):
         assert torch.equal(loss(wide)[key].detach(), loss(narrow)[key].detach()), key
+
+
+def test_masking_on_and_a_batch_without_a_mask_is_a_clear_error():
+    net = EnsembleQNetwork(num_members=2)
+    data = batch(2, 4).exclude(("next", "action_mask"))
+    with pytest.raises(KeyError, match="use_action_mask=True"):
+        EnsembleDQNLoss(net)(data)
+    assert torch.isfinite(EnsembleDQNLoss(net, use_action_mask=False)(data)["loss"])
