@@ -141,8 +141,8 @@ def _dueling_matrix(n_actions: int, dtype: torch.dtype, device: torch.device) ->
 _DUELING_MATRICES: dict = {}
 
 
-class _EnsembleTrunk(nn.Module):
-    """One network (``f`` or ``p``) for all K members: slot layers, ego layer, joint layer, head.
+class _TrunkBase(nn.Module):
+    """One network (``f`` or ``p``) for all K members; subclasses give the layers and the computation.
 
     :meth:`functional` runs the computation from given weight tensors (in :meth:`weights` order),
     which lets the loss evaluate the target ``f`` and the prior straight from its parameter containers,
@@ -150,6 +150,57 @@ class _EnsembleTrunk(nn.Module):
     weights, or calls the :class:`EnsembleLinear` modules when a forward hook is registered (so hooks
     work).
     """
+
+    n_actions: int
+    dueling: bool
+
+    def layers(self) -> list[EnsembleLinear]:
+        raise NotImplementedError
+
+    def _layer_names(self) -> list[str]:
+        raise NotImplementedError
+
+    def weight_names(self) -> list[str]:
+        """Names (relative to this trunk) of the tensors returned by :meth:`weights`, in order."""
+        return [f"{n}.{t}" for n in self._layer_names() for t in ("weight", "bias")]
+
+    def weights(self) -> list[Tensor]:
+        """``[weight, bias]`` of every layer of :meth:`layers`, flattened in that order."""
+        return [t for layer in self.layers() for t in (layer.weight, layer.bias)]
+
+    def forward(self, obs_KNO: Tensor) -> Tensor:
+        layers = self.layers()
+        K = layers[0].num_members
+        if obs_KNO.dim() != 3 or obs_KNO.shape[0] != K:
+            raise ValueError(f"trunk expects input [K={K}, N, in], got {tuple(obs_KNO.shape)}")
+        if _have_forward_hooks(layers):
+            # through the modules, so that their hooks run (and see outputs that are not modified later)
+            return self._run(obs_KNO, layers, inplace=False)
+        return self._run(obs_KNO, [_BoundLinear(layer.weight, layer.bias) for layer in layers], inplace=True)
+
+    def functional(self, weights: Sequence[Tensor], obs_GNO: Tensor) -> Tensor:
+        """Same as :meth:`forward` with the given ``weights`` (:meth:`weights` order, each ``[G, ...]``).
+
+        ``G`` is the leading dim of every weight and of ``obs_GNO`` ``[G, N, O]``; row ``g`` goes
+        through member ``g`` of the weights only. No shape checks (the caller's job), no module hooks.
+
+        >>> trunk = EnsembleQNetwork(num_members=2).f
+        >>> x = torch.rand(2, 5, 27)
+        >>> torch.equal(trunk.functional(trunk.weights(), x), trunk(x))
+        True
+        """
+        linears = [_BoundLinear(weights[i], weights[i + 1]) for i in range(0, len(weights), 2)]
+        return self._run(obs_GNO, linears, inplace=True)
+
+    def _head(self, out_KNH: Tensor) -> Tensor:
+        if not self.dueling:
+            return out_KNH
+        # V + A − mean_a A as one matmul with a constant [1+A, A] matrix (fewer ops than slicing).
+        return torch.matmul(out_KNH, _dueling_matrix(self.n_actions, out_KNH.dtype, out_KNH.device))
+
+
+class _EnsembleTrunk(_TrunkBase):
+    """The paper's network (Fig. 4) for all K members: slot layers, ego layer, joint layer, head."""
 
     def __init__(
         self,
@@ -188,38 +239,8 @@ class _EnsembleTrunk(nn.Module):
         """The layers in evaluation order: slot layers, ego layer, joint layer, head."""
         return [*self.slot_layers, self.ego_layer, self.joint_layer, self.head]
 
-    def weight_names(self) -> list[str]:
-        """Names (relative to this trunk) of the tensors returned by :meth:`weights`, in order."""
-        names = [f"slot_layers.{i}" for i in range(len(self.slot_layers))] + ["ego_layer", "joint_layer", "head"]
-        return [f"{n}.{t}" for n in names for t in ("weight", "bias")]
-
-    def weights(self) -> list[Tensor]:
-        """``[weight, bias]`` of every layer of :meth:`layers`, flattened in that order."""
-        return [t for layer in self.layers() for t in (layer.weight, layer.bias)]
-
-    def forward(self, obs_KNO: Tensor) -> Tensor:
-        layers = self.layers()
-        K = layers[0].num_members
-        if obs_KNO.dim() != 3 or obs_KNO.shape[0] != K:
-            raise ValueError(f"trunk expects input [K={K}, N, in], got {tuple(obs_KNO.shape)}")
-        if _have_forward_hooks(layers):
-            # through the modules, so that their hooks run (and see outputs that are not modified later)
-            return self._run(obs_KNO, layers, inplace=False)
-        return self._run(obs_KNO, [_BoundLinear(layer.weight, layer.bias) for layer in layers], inplace=True)
-
-    def functional(self, weights: Sequence[Tensor], obs_GNO: Tensor) -> Tensor:
-        """Same as :meth:`forward` with the given ``weights`` (:meth:`weights` order, each ``[G, ...]``).
-
-        ``G`` is the leading dim of every weight and of ``obs_GNO`` ``[G, N, O]``; row ``g`` goes
-        through member ``g`` of the weights only. No shape checks (the caller's job), no module hooks.
-
-        >>> trunk = EnsembleQNetwork(num_members=2).f
-        >>> x = torch.rand(2, 5, 27)
-        >>> torch.equal(trunk.functional(trunk.weights(), x), trunk(x))
-        True
-        """
-        linears = [_BoundLinear(weights[i], weights[i + 1]) for i in range(0, len(weights), 2)]
-        return self._run(obs_GNO, linears, inplace=True)
+    def _layer_names(self) -> list[str]:
+        return [f"slot_layers.{i}" for i in range(len(self.slot_layers))] + ["ego_layer", "joint_layer", "head"]
 
     def _run(self, obs_KNO: Tensor, linears, *, inplace: bool) -> Tensor:
         K, N, _ = obs_KNO.shape
@@ -236,11 +257,37 @@ class _EnsembleTrunk(nn.Module):
         slots_KNH = slots_KSD.view(K, N, -1)
         ego_KNH = relu(ego_linear(ego_KNE))
         joint_KNH = relu(joint_linear(torch.cat([ego_KNH, slots_KNH], dim=-1)))
-        out_KNH = head_linear(joint_KNH)
-        if not self.dueling:
-            return out_KNH
-        # V + A − mean_a A as one matmul with a constant [1+A, A] matrix (fewer ops than slicing).
-        return torch.matmul(out_KNH, _dueling_matrix(self.n_actions, out_KNH.dtype, out_KNH.device))
+        return self._head(head_linear(joint_KNH))
+
+
+class _EnsembleMLPTrunk(_TrunkBase):
+    """A plain MLP for all K members (any observation size): ``obs_dim → num_cells… → head`` (ReLU)."""
+
+    def __init__(self, *, num_members: int, n_actions: int, obs_dim: int, num_cells: Sequence[int],
+                 dueling: bool, frozen: bool, init: str) -> None:
+        super().__init__()
+        self.n_actions = n_actions
+        self.dueling = dueling
+        widths = [obs_dim, *num_cells]
+        self.hidden = nn.ModuleList(
+            EnsembleLinear(num_members, a, b, frozen=frozen, init=init) for a, b in zip(widths[:-1], widths[1:])
+        )
+        self.head = EnsembleLinear(num_members, widths[-1], n_actions + int(dueling), frozen=frozen, init=init)
+
+    def layers(self) -> list[EnsembleLinear]:
+        """The layers in evaluation order: hidden layers, head."""
+        return [*self.hidden, self.head]
+
+    def _layer_names(self) -> list[str]:
+        return [f"hidden.{i}" for i in range(len(self.hidden))] + ["head"]
+
+    def _run(self, obs_KNO: Tensor, linears, *, inplace: bool) -> Tensor:
+        relu = torch.relu_ if inplace else torch.relu
+        *hidden, head = linears
+        x = obs_KNO
+        for linear in hidden:
+            x = relu(linear(x))
+        return self._head(head(x))
 
 
 def _have_forward_hooks(modules: Sequence[nn.Module]) -> bool:
@@ -283,6 +330,10 @@ class EnsembleQNetwork(nn.Module):
         dueling: dueling head ``V + (A − mean_a A)`` (True).
         init: ``"torch"`` (``nn.Linear``'s default) or ``"xavier_normal"`` (Glorot-normal weights, zero
             biases, as the authors' code), for ``f`` and the prior alike (see :class:`EnsembleLinear`).
+        num_cells, obs_dim: a plain ensemble MLP instead of the slot network — ``obs_dim`` inputs, hidden
+            widths ``num_cells`` (TorchRL's ``MLP`` convention), ReLU, the same head; for any TorchRL task
+            (e.g. ``obs_dim=4, n_actions=2, num_cells=[64, 64]`` for CartPole). The prior has the same
+            architecture either way.
         population_size: S independent agents of K members each in one network (population training;
             default 1). Agent ``s`` owns members ``[s K, (s+1) K)``; build one from single-agent networks
             with :meth:`stack`, take one out with :meth:`agent`.
@@ -322,6 +373,8 @@ class EnsembleQNetwork(nn.Module):
         dueling: bool = True,
         init: str = "torch",
         population_size: int = 1,
+        num_cells: Sequence[int] | None = None,
+        obs_dim: int | None = None,
     ) -> None:
         super().__init__()
         _check_positive_int("num_members", num_members)
@@ -351,26 +404,32 @@ class EnsembleQNetwork(nn.Module):
         self.total_members = num_members * population_size
         self.prior_scale = prior_scale
         self.n_actions = n_actions
-        self.ego_dim = ego_dim
-        self.n_slots = n_slots
-        self.slot_dim = slot_dim
-        self.obs_dim = ego_dim + n_slots * slot_dim
         self.dueling = bool(dueling)
         self.init = init
-        self._arch = dict(
-            n_actions=n_actions,
-            ego_dim=ego_dim,
-            n_slots=n_slots,
-            slot_dim=slot_dim,
-            slot_hidden=slot_hidden,
-            ego_hidden=ego_hidden,
-            joint_hidden=joint_hidden,
-            dueling=self.dueling,
-            init=init,
-        )
-        trunk = dict(self._arch, num_members=self.total_members)
-        self.f = _EnsembleTrunk(**trunk, frozen=False)
-        self.prior = _EnsembleTrunk(**trunk, frozen=True) if prior_scale > 0.0 else None
+        if num_cells is None:  # the paper's slot network
+            if obs_dim is not None and obs_dim != ego_dim + n_slots * slot_dim:
+                raise ValueError(f"obs_dim={obs_dim} is not ego_dim + n_slots * slot_dim = "
+                                 f"{ego_dim + n_slots * slot_dim}; pass num_cells=[...] for a plain MLP")
+            self.ego_dim, self.n_slots, self.slot_dim = ego_dim, n_slots, slot_dim
+            self.obs_dim = ego_dim + n_slots * slot_dim
+            self._arch = dict(n_actions=n_actions, ego_dim=ego_dim, n_slots=n_slots, slot_dim=slot_dim,
+                              slot_hidden=slot_hidden, ego_hidden=ego_hidden, joint_hidden=joint_hidden,
+                              dueling=self.dueling, init=init)
+            trunk_cls = _EnsembleTrunk
+        else:  # a plain ensemble MLP over any observation size
+            if obs_dim is None:
+                raise ValueError("num_cells=[...] (a plain MLP) needs obs_dim, the observation size")
+            _check_positive_int("obs_dim", obs_dim)
+            num_cells = tuple(num_cells)
+            for i, h in enumerate(num_cells):
+                _check_positive_int(f"num_cells[{i}]", h)
+            self.obs_dim = obs_dim
+            self._arch = dict(n_actions=n_actions, obs_dim=obs_dim, num_cells=num_cells, dueling=self.dueling,
+                              init=init)
+            trunk_cls = _EnsembleMLPTrunk
+        trunk = {k: v for k, v in self._arch.items()}
+        self.f = trunk_cls(**trunk, num_members=self.total_members, frozen=False)
+        self.prior = trunk_cls(**trunk, num_members=self.total_members, frozen=True) if prior_scale > 0.0 else None
 
     # ------------------------------------------------------------------ populations
     @classmethod

@@ -249,3 +249,35 @@ def test_deepcopy_target_keeps_identical_prior(net):
     for (n, b), (_, bt) in zip(net.named_buffers(), target.named_buffers()):
         assert torch.equal(b, bt), n
     torch.testing.assert_close(target(_obs(3)), net(_obs(3)))
+
+
+def test_plain_mlp_architecture_for_any_observation_and_action_count():
+    # a generic ensemble MLP (e.g. CartPole: 4 observations, 2 actions); the prior has the same architecture
+    from tensordict import TensorDict
+
+    from rpf_torchrl.objectives import EnsembleDQNLoss
+
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=3, n_actions=2, obs_dim=4, num_cells=[16, 16], dueling=False)
+    assert net(torch.zeros(5, 4)).shape == (5, 3, 2)
+    assert net(torch.zeros(3, 7, 4), member_aligned=True).shape == (3, 7, 2)
+    assert [tuple(l.weight.shape) for l in net.prior.layers()] == [(3, 4, 16), (3, 16, 16), (3, 16, 2)]
+    assert sum(p.numel() for p in net.parameters()) == sum(b.numel() for b in net.prior.buffers())
+    with pytest.raises(ValueError, match="obs_dim"):
+        EnsembleQNetwork(num_members=2, num_cells=[8])
+    with pytest.raises(ValueError, match="num_cells"):
+        EnsembleQNetwork(num_members=2, obs_dim=54)
+    # the loss (no action masks here) trains it, and a population of MLPs is per agent what each is alone
+    K, M = 3, 8
+    data = TensorDict({
+        "observation": torch.randn(K, M, 4), "action": torch.randint(2, (K, M)),
+        ("next", "observation"): torch.randn(K, M, 4), ("next", "reward"): torch.ones(K, M, 1),
+        ("next", "done"): torch.zeros(K, M, 1, dtype=torch.bool),
+        ("next", "terminated"): torch.zeros(K, M, 1, dtype=torch.bool)}, [K, M])
+    out = EnsembleDQNLoss(net, use_action_mask=False)(data)
+    out["loss"].backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())
+    other = EnsembleQNetwork(num_members=3, n_actions=2, obs_dim=4, num_cells=[16, 16], dueling=False)
+    pop = EnsembleQNetwork.stack([net, other])
+    x = torch.randn(6, 4)
+    assert torch.equal(pop(torch.cat([x, x]))[6:], other(x)) and pop.agent(1).obs_dim == 4
