@@ -199,3 +199,12 @@ def test_reproduce_script_names_a_broken_agent_file_of_the_sweep(tmp_path):
     (run / "agent.pt").write_bytes(b"")
     with pytest.raises(SystemExit, match=re.escape(f"{run / 'agent.pt'} is empty")):
         _script("reproduce").main(["evaluate", "--sweep-dir", str(tmp_path / "sweep"), "--min-step", "5"])
+
+
+def test_reproduce_train_runs_one_population_per_agent(tmp_path):
+    _run(["scripts/reproduce.py", "train", "--sweep-dir", str(tmp_path), "--steps", "300", "--seeds", "0,1",
+          "--agents", "dqn", "--jobs", "1", "training.learning_starts=100", "training.replay_capacity=2000",
+          "training.checkpoint_interval=100", "evaluation.interval=300", "evaluation.num_episodes=4"])
+    for seed in (0, 1):
+        rows = (tmp_path / "dqn_seeds0-1" / f"dqn_seed{seed}" / "metrics.csv").read_text().splitlines()
+        assert [r.split(",")[0] for r in rows[1:]] == ["0", "300"]
