@@ -309,6 +309,7 @@ class Trainer:
             total_frames=-1,
             exploration_type=ExplorationType.RANDOM,
             split_trajs=False,
+            track_traj_ids=False,  # trajectory ids are not used (nor stored): not tracking them saves a step's work
             auto_register_policy_transforms=False,
         )
         self.test_set = TestSet(cfg.env, cfg.evaluation)
