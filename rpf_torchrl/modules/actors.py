@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential, dispatch, skip_existing
 from torch import Tensor
-from torchrl.data import Categorical, Composite
+from torchrl.data import Categorical, Composite, OneHot
 from torchrl.modules import EGreedyModule
 
 from rpf_torchrl.modules.ensemble import EnsembleQNetwork, EnsembleQNetworkMode, make_ensemble_value_module
@@ -65,6 +65,23 @@ class _KeyedModule(TensorDictModuleBase):
             setattr(self, name, key)
         self._update_in_out_keys()
         return self
+
+    def _init_spec(self, action_spec) -> None:
+        """The env's action spec (optional): ``Categorical(n)`` (integer actions) or ``OneHot(n)`` (one-hot
+        actions, as TorchRL's default ``GymEnv``); the module then checks its actions against ``n`` and
+        writes them in the spec's encoding."""
+        if action_spec is not None and not isinstance(action_spec, (Categorical, OneHot)):
+            raise TypeError(f"action_spec must be a torchrl Categorical or OneHot spec, got {type(action_spec).__name__}")
+        self.spec = action_spec
+
+    def _write_action(self, tensordict: TensorDictBase, action_B: Tensor, n_learned: int) -> None:
+        if self.spec is not None:
+            n = int(self.spec.space.n)
+            if n_learned > n:
+                raise ValueError(f"the network has {n_learned} actions but the action spec only {n}")
+            if isinstance(self.spec, OneHot):
+                action_B = torch.nn.functional.one_hot(action_B, n).to(self.spec.dtype)
+        tensordict.set(self.action_key, action_B)
 
     def _mask_BA(self, tensordict: TensorDictBase, q_BA: Tensor) -> Tensor:
         if self.action_mask_key is None:
@@ -145,7 +162,8 @@ class ThompsonQValueModule(_KeyedModule):
     Writes:
         * ``action_key`` ``[*B]`` int64 (``"action"``) = ``argmax_{a available} Q_ν(s, a)``.
 
-    All constructor args are keyword-only key names; remap later with :meth:`set_keys`.
+    All constructor args are keyword-only: the key names (remap later with :meth:`set_keys`) and the
+    env's ``action_spec`` (optional; with a ``OneHot`` spec the action is written one-hot).
 
     >>> from tensordict import TensorDict
     >>> q_BKA = torch.tensor([[[0., 1., 2.], [5., 1., 0.]]])          # B=1, K=2, A=3
@@ -165,8 +183,10 @@ class ThompsonQValueModule(_KeyedModule):
         ensemble_index_key="ensemble_index",
         action_mask_key="action_mask",
         action_key="action",
+        action_spec=None,
     ) -> None:
         super().__init__()
+        self._init_spec(action_spec)
         self._init_keys(
             action_value_key=action_value_key,
             ensemble_index_key=ensemble_index_key,
@@ -188,7 +208,7 @@ class ThompsonQValueModule(_KeyedModule):
         gather_B1A = idx_B[..., None, None].expand(*idx_B.shape, 1, A)
         q_BA = q_BKA.gather(-2, gather_B1A).squeeze(-2)
         action_B = _masked_argmax(q_BA, self._mask_BA(tensordict, q_BA))
-        tensordict.set(self.action_key, action_B)
+        self._write_action(tensordict, action_B, A)
         return tensordict
 
 
@@ -217,8 +237,11 @@ class ConfidenceGatedQValueModule(_KeyedModule):
           mean-greedy available action before gating (the paper's "c_v of the chosen action", Fig. 6);
           meaningless (c_v of action 0) in a row with no available action at all.
 
-    Args (keyword-only): ``cv_safe`` (> 0, paper: 0.2), ``fallback_action`` (6), ``eps`` (> 0) and the
-    key names above (``None`` for ``cv_key``/``action_cv_key``/``fallback_used_key`` skips writing it).
+    Args (keyword-only): ``cv_safe`` (> 0, paper: 0.2), ``fallback_action`` (6, the intersection's a_safe;
+    pass another env's own), ``eps`` (> 0), the key names above (``None`` for
+    ``cv_key``/``action_cv_key``/``fallback_used_key`` skips writing it) and the env's ``action_spec``
+    (optional, ``Categorical`` or ``OneHot``): ``fallback_action`` is checked against it, and with a
+    ``OneHot`` spec the action is written one-hot.
 
     >>> from tensordict import TensorDict
     >>> q_BKA = torch.tensor([[[1.0, 2.0], [1.2, 4.0]],   # cv = [0.0909, 0.3333]: action 1 rejected
@@ -250,6 +273,7 @@ class ConfidenceGatedQValueModule(_KeyedModule):
         cv_key="cv",
         fallback_used_key="fallback_used",
         action_cv_key="action_cv",
+        action_spec=None,
     ) -> None:
         super().__init__()
         cv_safe = float(cv_safe)
@@ -260,6 +284,10 @@ class ConfidenceGatedQValueModule(_KeyedModule):
             raise ValueError(f"eps must be a finite float > 0, got {eps!r}")
         if isinstance(fallback_action, bool) or not isinstance(fallback_action, int) or fallback_action < 0:
             raise ValueError(f"fallback_action must be an int >= 0, got {fallback_action!r}")
+        self._init_spec(action_spec)
+        if action_spec is not None and fallback_action >= int(action_spec.space.n):
+            raise ValueError(f"fallback_action={fallback_action} is not an action of the action spec "
+                             f"(0..{int(action_spec.space.n) - 1}): pass the env's fallback action explicitly")
         self.cv_safe = cv_safe
         self.fallback_action = fallback_action
         self.eps = eps
@@ -287,7 +315,7 @@ class ConfidenceGatedQValueModule(_KeyedModule):
         gated_B = _masked_argmax(mean_BA, confident_BA)
         fallback_B = ~confident_BA.any(dim=-1)
         action_B = torch.where(fallback_B, torch.full_like(gated_B, self.fallback_action), gated_B)
-        tensordict.set(self.action_key, action_B)
+        self._write_action(tensordict, action_B, mean_BA.shape[-1])
         if self.cv_key is not None:
             tensordict.set(self.cv_key, cv_BA)
         if self.fallback_used_key is not None:
@@ -365,6 +393,7 @@ def make_thompson_actor(
     ensemble_index_key="ensemble_index",
     action_mask_key="action_mask",
     action_key="action",
+    action_spec=None,
 ) -> EnsembleActor:
     """Training actor of the ensemble RPF agent: ``EnsembleActor(value module, Thompson)``.
 
@@ -388,6 +417,7 @@ def make_thompson_actor(
             ensemble_index_key=ensemble_index_key,
             action_mask_key=action_mask_key,
             action_key=action_key,
+            action_spec=action_spec,
         ),
     )
 
@@ -402,6 +432,7 @@ def make_gated_actor(
     action_value_key="action_value",
     action_mask_key="action_mask",
     action_key="action",
+    action_spec=None,
 ) -> EnsembleActor:
     """Evaluation actor (paper Eq. 6): ``EnsembleActor(value module, ConfidenceGatedQValueModule)``.
 
@@ -427,6 +458,7 @@ def make_gated_actor(
             action_value_key=action_value_key,
             action_mask_key=action_mask_key,
             action_key=action_key,
+            action_spec=action_spec,
         ),
     )
 

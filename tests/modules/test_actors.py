@@ -380,3 +380,28 @@ def test_a_missing_mask_is_a_clear_error_and_no_mask_key_means_every_action():
         make_thompson_actor(net)(td.clone())
     out = make_thompson_actor(net, action_mask_key=None)(td.clone())
     assert out["action"].shape == (3,) and bool(((out["action"] >= 0) & (out["action"] < 6)).all())
+
+
+def test_action_specs_one_hot_and_an_explicit_fallback():
+    # a generic env (2 actions, one-hot like TorchRL's default GymEnv): actions written one-hot; the
+    # fallback must be one of the env's actions
+    from tensordict import TensorDict
+    from torchrl.data import Categorical, OneHot
+
+    from rpf_torchrl.modules import EnsembleQNetwork, make_gated_actor, make_thompson_actor
+
+    net = EnsembleQNetwork(num_members=3, n_actions=2, obs_dim=4, num_cells=[8])
+    td = TensorDict(observation=torch.randn(5, 4), ensemble_index=torch.zeros(5, dtype=torch.long), batch_size=[5])
+    out = make_thompson_actor(net, action_mask_key=None, action_spec=OneHot(2))(td.clone())
+    assert out["action"].shape == (5, 2) and bool((out["action"].sum(-1) == 1).all())
+    plain = make_thompson_actor(net, action_mask_key=None)(td.clone())["action"]
+    assert torch.equal(out["action"].long().argmax(-1), plain)
+    with pytest.raises(ValueError, match="fallback_action=6 is not an action of the action spec"):
+        make_gated_actor(net, action_mask_key=None, action_spec=Categorical(2))
+    gated = make_gated_actor(net, cv_safe=1e-9, fallback_action=0, action_mask_key=None, action_spec=OneHot(2))
+    out = gated(td.clone())
+    assert bool(out["fallback_used"].all()) and bool((out["action"][:, 0] == 1).all())
+    with pytest.raises(ValueError, match="network has 2 actions but the action spec only 1"):
+        make_thompson_actor(net, action_mask_key=None, action_spec=Categorical(1))(td.clone())
+    with pytest.raises(TypeError, match="Categorical or OneHot"):
+        make_thompson_actor(net, action_spec="categorical")
