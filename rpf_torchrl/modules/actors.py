@@ -115,6 +115,26 @@ class EnsembleActor(TensorDictSequential):
     ``TensorDictSequential``'s own path.
     """
 
+    def set_keys(self, **kwargs) -> "EnsembleActor":
+        """Remap keys of the action-selection modules (``actor.set_keys(action_mask_key="mask")``, the
+        names of their ``set_keys``) and recompute the actor's ``in_keys`` / ``out_keys``; returns ``self``.
+        A name no module knows raises ``ValueError``."""
+        keyed = [m for m in self.module if isinstance(m, _KeyedModule)]
+        known = {n for m in keyed for n in (*m._in_key_names, *m._out_key_names)}
+        unknown = sorted(set(kwargs) - known)
+        if unknown:
+            raise ValueError(f"EnsembleActor.set_keys: unknown key name(s) {unknown}; valid: {sorted(known)}")
+        for m in keyed:
+            mine = {k: v for k, v in kwargs.items() if k in (*m._in_key_names, *m._out_key_names)}
+            if mine:
+                m.set_keys(**mine)
+        in_keys, out_keys = [], []
+        for m in self.module:  # an input is a key read before any module wrote it
+            in_keys += [k for k in m.in_keys if k not in out_keys and k not in in_keys]
+            out_keys += [k for k in m.out_keys if k not in out_keys]
+        self.in_keys, self.out_keys = in_keys, out_keys
+        return self
+
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs):
         if (

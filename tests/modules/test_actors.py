@@ -405,3 +405,18 @@ def test_action_specs_one_hot_and_an_explicit_fallback():
         make_thompson_actor(net, action_mask_key=None, action_spec=Categorical(1))(td.clone())
     with pytest.raises(TypeError, match="Categorical or OneHot"):
         make_thompson_actor(net, action_spec="categorical")
+
+
+def test_actor_set_keys_updates_in_keys_and_refuses_unknown_names():
+    from tensordict import TensorDict
+
+    from rpf_torchrl.modules import EnsembleQNetwork, make_thompson_actor
+
+    actor = make_thompson_actor(EnsembleQNetwork(num_members=2))
+    assert actor.set_keys(action_mask_key="mask") is actor
+    assert actor.in_keys == ["observation", "ensemble_index", "mask"] and actor.out_keys == ["action_value", "action"]
+    td = TensorDict(observation=torch.zeros(3, 27), ensemble_index=torch.zeros(3, dtype=torch.long),
+                    mask=torch.zeros(3, 7, dtype=torch.bool).index_fill_(1, torch.tensor([4]), True), batch_size=[3])
+    assert actor(td)["action"].tolist() == [4, 4, 4]
+    with pytest.raises(ValueError, match="unknown key name"):
+        actor.set_keys(action_mask="mask")
