@@ -3,21 +3,31 @@ with the library's network, member sampler, bootstrap replay, loss and actors; n
 
     python examples/cartpole_rpf.py --seed 0 --steps 50000 [--out curve.csv]
 
-Prints (and writes with --out) the greedy return on 5 test episodes every --eval-every steps.
+Prints (and writes with --out) the greedy return on 5 test episodes every --eval-every steps, then the
+confidence criterion's c_v (of the greedy action, over 5 episodes) on CartPole and on a shifted one (a pole
+--shift-length times as long): an ensemble that knows what it does not know is less certain there.
 """
 
 import argparse
 import csv
 import math
 
+import gymnasium as gym
 import torch
 from torchrl.collectors import Collector
-from torchrl.envs import GymEnv, RewardSum, TransformedEnv
+from torchrl.envs import GymWrapper, RewardSum, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rpf_torchrl.data import BootstrapReplayBuffer
 from rpf_torchrl.modules import EnsembleQNetwork, SampleEnsembleMember, make_gated_actor, make_thompson_actor
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
+
+
+def cartpole(length_factor: float = 1.0) -> GymWrapper:
+    env = gym.make("CartPole-v1")
+    u = env.unwrapped  # a longer pole: gymnasium's CartPole has no option for it
+    u.length, u.polemass_length = u.length * length_factor, u.polemass_length * length_factor
+    return GymWrapper(env, categorical_action_encoding=True)
 
 
 def main(argv=None):
@@ -27,11 +37,12 @@ def main(argv=None):
     p.add_argument("--members", type=int, default=10)
     p.add_argument("--learning-starts", type=int, default=1_000)
     p.add_argument("--eval-every", type=int, default=2_500)
+    p.add_argument("--shift-length", type=float, default=2.0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     torch.manual_seed(a.seed)
     torch.set_num_threads(1)
-    env = TransformedEnv(GymEnv("CartPole-v1", categorical_action_encoding=True), RewardSum())
+    env = TransformedEnv(cartpole(), RewardSum())
     env.append_transform(SampleEnsembleMember(num_members=a.members, seed=a.seed + 1))
     env.set_seed(a.seed)
     obs_dim, n_actions = env.observation_spec["observation"].shape[-1], env.action_spec.space.n
@@ -46,7 +57,7 @@ def main(argv=None):
     collector = Collector(env, actor, frames_per_batch=1, total_frames=a.steps,
                           exploration_type=ExplorationType.RANDOM, track_traj_ids=False,
                           auto_register_policy_transforms=False)
-    test_env = GymEnv("CartPole-v1", categorical_action_encoding=True)
+    test_env, shifted = cartpole(), cartpole(a.shift_length)
     rows = []
     for step, data in enumerate(collector, start=1):
         buffer.extend(data)  # Algorithm 1: one environment step, then one update of every member
@@ -61,6 +72,10 @@ def main(argv=None):
             rows.append({"step": step, "greedy_return": sum(returns) / len(returns)})
             print(rows[-1], flush=True)
     collector.shutdown()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for name, e in (("cartpole", test_env), (f"pole x{a.shift_length:g}", shifted)):
+            cv = torch.cat([e.rollout(500, greedy)["action_cv"] for _ in range(5)])
+            print(f"c_v of the greedy action on {name}: mean {cv.mean():.3f}, p90 {cv.quantile(0.9):.3f}")
     if a.out:
         with open(a.out, "w", newline="") as f:
             writer = csv.DictWriter(f, ["step", "greedy_return"])
