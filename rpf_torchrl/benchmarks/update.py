@@ -38,7 +38,7 @@ from rpf_torchrl.modules import EnsembleQNetwork
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
 from rpf_torchrl.train import PRIOR_KEYS, own_member
 
-OBS_DIM, N_ACTIONS = 27, 6
+from rpf_torchrl.layout import N_ACTIONS, OBS_DIM  # noqa: E402
 
 
 def synthetic_transitions(n: int, *, generator: torch.Generator, prior_members: int = 0) -> TensorDict:

@@ -33,8 +33,7 @@ __all__ = ["IntersectionConfig", "SCENARIOS", "MAX_VEHICLES"]
 
 #: scenario names understood by the simulator (paper Fig. 3)
 SCENARIOS = ("single", "bidirectional")
-#: number of vehicle slots in the observation (paper: four surrounding vehicles)
-MAX_VEHICLES = 4
+from rpf_torchrl.layout import MAX_VEHICLES  # noqa: E402  (number of vehicle slots; the layout, one place)
 
 
 @dataclass

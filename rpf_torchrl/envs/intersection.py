@@ -24,12 +24,7 @@ __all__ = [
     "OBS_FEATURES",
 ]
 
-#: number of learned (tactical) actions: take way, give way, follow car 1..4
-N_ACTIONS = 6
-#: the fallback a_safe (give way, no jerk limit, a_max = 10 m/s²); accepted by ``step`` but never sampled
-FALLBACK_ACTION = 6
-#: observation size: 3 ego features + 4 slots x 6 features
-OBS_DIM = 3 + 6 * MAX_VEHICLES
+from rpf_torchrl.layout import FALLBACK_ACTION, N_ACTIONS, OBS_DIM  # noqa: E402  (the layout, one place)
 ACTION_NAMES = ("take way", "give way", "follow car 1", "follow car 2", "follow car 3", "follow car 4", "fallback")
 #: names of the 27 observation entries, in order
 OBS_FEATURES = ("p_goal_e", "v_e", "a_e") + tuple(

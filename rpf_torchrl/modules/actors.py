@@ -35,8 +35,7 @@ __all__ = [
     "LearnedActionEGreedyModule",
 ]
 
-# Same value as the env's constant (not imported on purpose: modules do not depend on envs/).
-FALLBACK_ACTION = 6
+from rpf_torchrl.layout import FALLBACK_ACTION  # noqa: E402  (the intersection's a_safe; the layout, one place)
 
 
 class _KeyedModule(TensorDictModuleBase):

@@ -39,13 +39,11 @@ __all__ = [
     "make_ensemble_value_module",
 ]
 
-# Same values as the env's constants (not imported on purpose: modules do not depend on envs/).
-N_ACTIONS = 6
+from rpf_torchrl.layout import EGO_DIM, N_ACTIONS, SLOT_DIM  # noqa: E402  (the paper's layout, one place)
+from rpf_torchrl.layout import MAX_VEHICLES as N_SLOTS  # noqa: E402
+
 #: weight initialisations of :class:`EnsembleLinear` (see its docstring)
 INITS = ("torch", "xavier_normal")
-EGO_DIM = 3
-N_SLOTS = 4
-SLOT_DIM = 6
 
 
 def _check_positive_int(name: str, value) -> int:
