@@ -19,7 +19,8 @@ from torchrl.envs import GymWrapper, RewardSum, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rpf_torchrl.data import BootstrapReplayBuffer
-from rpf_torchrl.modules import EnsembleQNetwork, SampleEnsembleMember, make_gated_actor, make_thompson_actor
+from rpf_torchrl.envs import SampleEnsembleMember
+from rpf_torchrl.modules import EnsembleQNetwork, make_gated_actor, make_thompson_actor
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
 
 

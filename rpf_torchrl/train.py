@@ -63,11 +63,10 @@ from rpf_torchrl.checkpoint import (
 )
 from rpf_torchrl.config import AgentConfig, Config, run_name, to_config
 from rpf_torchrl.data import BootstrapReplayBuffer
-from rpf_torchrl.envs import IntersectionEnv
+from rpf_torchrl.envs import IntersectionEnv, SampleEnsembleMember
 from rpf_torchrl.modules import (
     EnsembleQNetwork,
     GroupedRNG,
-    SampleEnsembleMember,
     make_dqn_actor,
     make_thompson_actor,
 )

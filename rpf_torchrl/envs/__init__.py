@@ -1,7 +1,9 @@
 """Intersection environment (Hoel, Tram, Sjöberg, ITSC 2020) as batched TorchRL components.
 
-``IntersectionEnv`` (TorchRL ``EnvBase``), its config ``IntersectionConfig``, rendering helpers
-and the gymnasium registration ``"rpf_torchrl/Intersection-v0"`` (registered on import).
+``IntersectionEnv`` (TorchRL ``EnvBase``), its config ``IntersectionConfig``, rendering helpers,
+the gymnasium registration ``"rpf_torchrl/Intersection-v0"`` (registered on import), and the
+environment transform ``SampleEnsembleMember`` (the per-episode ensemble member of Thompson
+exploration, for any TorchRL env).
 """
 
 from rpf_torchrl.envs.config import MAX_VEHICLES, SCENARIOS, IntersectionConfig
@@ -14,6 +16,7 @@ from rpf_torchrl.envs.intersection import (
     IntersectionEnv,
 )
 from rpf_torchrl.envs.render import render_scene, save_gif
+from rpf_torchrl.envs.transforms import SampleEnsembleMember
 from rpf_torchrl.envs.gym_wrapper import GYM_ID, IntersectionGymEnv, MaskedDiscrete, register_gym
 
 register_gym()
@@ -34,4 +37,5 @@ __all__ = [
     "IntersectionGymEnv",
     "MaskedDiscrete",
     "register_gym",
+    "SampleEnsembleMember",
 ]

@@ -15,7 +15,6 @@ from rpf_torchrl.modules.ensemble import (
     EnsembleQNetworkMode,
     make_ensemble_value_module,
 )
-from rpf_torchrl.modules.transforms import SampleEnsembleMember
 
 __all__ = [
     "FALLBACK_ACTION",
@@ -24,7 +23,6 @@ __all__ = [
     "EnsembleQNetwork",
     "EnsembleQNetworkMode",
     "GroupedRNG",
-    "SampleEnsembleMember",
     "ThompsonQValueModule",
     "make_dqn_actor",
     "make_ensemble_value_module",

@@ -8,11 +8,11 @@ from tensordict import TensorDict
 from torchrl.envs import ExplorationType, TransformedEnv, set_exploration_type
 from torchrl.modules import EGreedyModule
 
+from rpf_torchrl.envs import SampleEnsembleMember
 from rpf_torchrl.modules import (
     FALLBACK_ACTION,
     ConfidenceGatedQValueModule,
     EnsembleQNetwork,
-    SampleEnsembleMember,
     ThompsonQValueModule,
     make_dqn_actor,
     make_gated_actor,

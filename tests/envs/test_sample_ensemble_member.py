@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from rpf_torchrl.modules import SampleEnsembleMember
+from rpf_torchrl.envs import SampleEnsembleMember
 
 K = 10
 

@@ -1,4 +1,4 @@
-"""A tiny batched EnvBase with the project's observation/action-mask/action layout, for module tests."""
+"""Shared fixtures: a tiny batched EnvBase with the project's observation/action-mask/action layout (module and transform tests)."""
 
 import pytest
 import torch
