@@ -16,12 +16,12 @@ import math
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential, dispatch, skip_existing
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import Tensor
 from torchrl.data import Categorical, Composite, OneHot
 from torchrl.modules import EGreedyModule
 
-from rpf_torchrl.modules.ensemble import EnsembleQNetwork, EnsembleQNetworkMode, make_ensemble_value_module
+from rpf_torchrl.modules.ensemble import EnsembleQNetwork, make_ensemble_value_module
 
 __all__ = [
     "FALLBACK_ACTION",
@@ -104,14 +104,9 @@ class _KeyedModule(TensorDictModuleBase):
 
 
 class EnsembleActor(TensorDictSequential):
-    """The :class:`~tensordict.nn.TensorDictSequential` built by the ``make_*_actor`` factories.
-
-    Same modules, keys and results as a plain ``TensorDictSequential``; a plain call
-    ``actor(tensordict)`` (in place, no ``tensordict_out``, no ``set_skip_existing``) runs the modules
-    one after the other on ``tensordict`` directly, and the ensemble value module (``[0]``, from
-    :func:`~rpf_torchrl.modules.make_ensemble_value_module`, without hooks) as one tensor call: the
-    per-step overhead of acting stays small next to the network. Any other call takes
-    ``TensorDictSequential``'s own path.
+    """The :class:`~tensordict.nn.TensorDictSequential` built by the ``make_*_actor`` factories: the same
+    modules, keys and results, plus :meth:`set_keys` over the action modules. (A hand-written fast path
+    of its call measured 0.995× end to end, `bench.py train`-style, and was removed.)
     """
 
     def set_keys(self, **kwargs) -> "EnsembleActor":
@@ -133,36 +128,6 @@ class EnsembleActor(TensorDictSequential):
             out_keys += [k for k in m.out_keys if k not in out_keys]
         self.in_keys, self.out_keys = in_keys, out_keys
         return self
-
-    @dispatch(auto_batch_size=False)
-    def forward(self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs):
-        if (
-            tensordict_out is not None
-            or kwargs
-            or self.inplace not in (None, True)
-            or self._select_before_return
-            or self.partial_tolerant
-            or skip_existing()
-        ):
-            return super().forward(tensordict, tensordict_out, **kwargs)
-        for module in self._module_iter():
-            if _is_plain_value_module(module):
-                tensordict.set(module.out_keys[0], module.module(tensordict.get(module.in_keys[0])))
-            else:
-                tensordict = module(tensordict)
-        return tensordict
-
-
-def _is_plain_value_module(module) -> bool:
-    # make_ensemble_value_module's TensorDictModule, with nothing that its own call would add
-    return (
-        type(module) is TensorDictModule
-        and type(module.module) is EnsembleQNetworkMode
-        and len(module.in_keys) == 1
-        and len(module.out_keys) == 1
-        and not (module._forward_hooks or module._forward_pre_hooks)
-        and not (module.module._forward_hooks or module.module._forward_pre_hooks)
-    )
 
 
 def _masked_argmax(values_BA: Tensor, allowed_BA: Tensor) -> Tensor:

@@ -311,7 +311,7 @@ def test_dqn_annealing_and_reproducible():
     assert torch.equal(a1, a2)
 
 
-# ------------------------------------------------------------------ EnsembleActor direct call
+# ------------------------------------------------------------------ EnsembleActor is a TensorDictSequential
 @pytest.mark.parametrize("factory", ["thompson", "gated", "dqn"])
 def test_actor_direct_call_equals_tensordict_sequential(factory):
     from tensordict.nn import TensorDictSequential, set_skip_existing
