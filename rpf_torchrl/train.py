@@ -242,13 +242,8 @@ def save_agent(path: Path, net: EnsembleQNetwork, cfg: Config, step: int) -> Non
     os.replace(tmp, path)
 
 
-def _rows(state: dict, lo: int, hi: int) -> dict:
-    """Rows ``[lo, hi)`` of every batched tensor of a state dict (a seed's environments)."""
-    return {k: v[lo:hi].clone() if isinstance(v, torch.Tensor) and v.dim() > 0 else v for k, v in state.items()}
-
-
 def _cat(states: list[dict]) -> dict:
-    """The inverse of :func:`_rows` / :func:`~rpf_torchrl.modules.ensemble.slice_members`: batched tensors
+    """The inverse of :func:`~rpf_torchrl.modules.ensemble.slice_members` (a seed's members or env rows): batched tensors
     concatenated along dim 0 in seed order, everything else taken from the first seed."""
     return {
         k: torch.cat([s[k] for s in states]) if isinstance(v, torch.Tensor) and v.dim() > 0 else v
@@ -333,7 +328,7 @@ class Trainer:
         K, n = self.cfg.agent.num_members, self.cfg.training.num_envs
         optim = self.optim.state_dict()
         optim["state"] = {p: slice_members(st, i, K) for p, st in optim["state"].items()}
-        env_state = _rows(self.env.base_env.state_dict(), i * n, (i + 1) * n)
+        env_state = slice_members(self.env.base_env.state_dict(), i, n)  # seed i's n env rows
         extra = env_state.pop("_extra_state")  # one generator and decision phase per seed
         rng, phase = extra["rng_states"][i], extra["phases"][i]
         env_state["_extra_state"] = {**extra, "rng_state": rng, "rng_states": [rng], "phase": phase, "phases": [phase]}

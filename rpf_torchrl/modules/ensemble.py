@@ -540,7 +540,8 @@ class EnsembleQNetwork(nn.Module):
 
 
 def slice_members(state: dict, index: int, num_members: int) -> dict:
-    """Agent ``index``'s part of a population's state dict: every tensor's members
+    """Agent ``index``'s part of a population's state dict (its members, or with ``num_members`` = rows per
+    agent its environment rows): every tensor's entries
     ``[index K, (index+1) K)`` along dim 0 (network weights, their Adam moments); other entries as they are."""
     lo = index * num_members
     return {
