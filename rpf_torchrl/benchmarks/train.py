@@ -1,6 +1,8 @@
 """``scripts/bench.py train``: environment steps per second of the whole training loop with updates
 (collector, replay, one K-member update per step, target update), RPF (K=10) beside DQN (K=1) in
-the same run, and the projected wall time of the paper's 3M-step run.
+the same run, and the projected wall time of the paper's 3M-step run. ``--compare-replay-read`` also
+times each agent with the replay storage read by TorchRL's own ``LazyTensorStorage.get`` (the same keys
+and values) instead of :class:`~rpf_torchrl.data.BootstrapStorage`'s gather-only read, in the same run.
 
 The clock runs only after ``learning_starts`` (every step then carries an update) and excludes the
 evaluations; see ``time/steps_per_second`` in a run's ``train_log.csv`` for the same figure in training.
@@ -9,8 +11,15 @@ evaluations; see ``time/steps_per_second`` in a run's ``train_log.csv`` for the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import tempfile
 from typing import Sequence
+from unittest import mock
+
+import torch
+from torchrl.data import LazyTensorStorage
+
+from rpf_torchrl.data import BootstrapStorage
 
 from rpf_torchrl.config import compose, to_config
 from rpf_torchrl.train import Trainer
@@ -25,10 +34,13 @@ def measure(
     steps_per_collect: int,
     seeds: Sequence[int] | None = None,
     overrides: Sequence[str] = (),
+    prefill: int = 0,
 ) -> float:
     """Environment steps per second of the training loop, with updates, after ``warmup`` steps without
     them, summed over the seeds of a population (``seeds``; ``None``: one run of seed 0);
-    ``overrides``: further Hydra overrides, e.g. ``training.updates_per_step=0.25``."""
+    ``overrides``: further Hydra overrides, e.g. ``training.updates_per_step=0.25``; ``prefill``: synthetic
+    transitions stored in every replay buffer before the run (random observations), so that sampling
+    reads a buffer of that size (the paper's runs sample from a full 500k buffer after 500k steps)."""
     batch = num_envs * steps_per_collect
     pop = [] if seeds is None else [f"training.seeds=[{','.join(str(s) for s in seeds)}]"]
     cfg = to_config(compose([
@@ -48,10 +60,44 @@ def measure(
     ]))
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, tmp)
+        if prefill:
+            _prefill(trainer, prefill)
         trainer.run()
         rows = [r for r in trainer.train_rows[0] if r["step"] > warmup]
     per_seed = sum(r["time/steps_per_second"] for r in rows) / len(rows)
     return per_seed * len(trainer.seeds)
+
+
+def _prefill(trainer: Trainer, n: int) -> None:
+    from rpf_torchrl.train import PRIOR_KEYS, REPLAY_KEYS
+
+    one = trainer.env.fake_tensordict()[:1].select(*REPLAY_KEYS)
+    for i, buffer in enumerate(trainer.buffers):
+        td = one.expand(n).clone()
+        td["observation"].uniform_(-1, 1)
+        td["next", "observation"].uniform_(-1, 1)
+        td["next", "truncated"].zero_()
+        if trainer.net.prior is not None:
+            p = trainer.net.prior_values(td["observation"][:1])  # [1, S K, A]: seed i's K members
+            K = trainer.cfg.agent.num_members
+            shape = (n, K, *p.shape[2:])
+            td.set(PRIOR_KEYS[0], torch.randn(shape))
+            td.set(PRIOR_KEYS[1], torch.randn(shape))
+        buffer.extend(td)
+
+
+def _torchrl_read(storage: BootstrapStorage, index):
+    # TorchRL's read of the whole nested TensorDict, then the same selection and mask decoding
+    data = LazyTensorStorage.get(storage, index).select(*storage._read_keys(), strict=False)
+    codec = storage.mask_codec
+    if codec is not None and codec.packed and codec.storage_key in data.keys():
+        data.set("bootstrap_mask", codec.decode(data.pop(codec.storage_key)))
+    return data
+
+
+def torchrl_replay_read():
+    """Context in which every BootstrapStorage is read by TorchRL's ``LazyTensorStorage.get``."""
+    return mock.patch.object(BootstrapStorage, "get", _torchrl_read)
 
 
 def main(argv=None) -> dict[str, float]:
@@ -60,13 +106,25 @@ def main(argv=None) -> dict[str, float]:
     p.add_argument("--warmup", type=int, default=1000, help="steps before updates start (not timed)")
     p.add_argument("--num-envs", type=int, default=1)
     p.add_argument("--steps-per-collect", type=int, default=1)
+    p.add_argument("--prefill", type=int, default=0,
+                   help="synthetic transitions stored in the replay buffer before the run (e.g. 500000: a full buffer)")
+    p.add_argument("--compare-replay-read", action="store_true",
+                   help="also time each agent with TorchRL's own storage read (same run)")
     p.add_argument("overrides", nargs="*", help="Hydra overrides for both agents, e.g. agent.batch_size=128")
     a = p.parse_args(argv)
     out = {}
+    reads = ("gather", "torchrl") if a.compare_replay_read else ("gather",)
     for agent in ("rpf", "dqn"):
-        out[agent] = measure(agent, steps=a.steps, warmup=a.warmup, num_envs=a.num_envs,
-                             steps_per_collect=a.steps_per_collect, overrides=a.overrides)
-    for agent, sps in out.items():
+        for read in reads:
+            with torchrl_replay_read() if read == "torchrl" else contextlib.nullcontext():
+                sps = measure(agent, steps=a.steps, warmup=a.warmup, num_envs=a.num_envs,
+                              steps_per_collect=a.steps_per_collect, overrides=a.overrides, prefill=a.prefill)
+            out[agent if read == "gather" else f"{agent}_torchrl_read"] = sps
+        if a.compare_replay_read:
+            print(f"{agent:4s} BootstrapStorage gather read {out[agent]:6.0f} vs TorchRL's read "
+                  f"{out[f'{agent}_torchrl_read']:6.0f} env steps/s: {out[agent] / out[f'{agent}_torchrl_read']:.3f}x")
+    for agent in ("rpf", "dqn"):
+        sps = out[agent]
         print(f"{agent:4s} training loop: {sps:8.0f} env steps/s with updates"
               f"  -> 3M steps in {3e6 / sps / 3600:5.2f} h (target for rpf: >= 1000 steps/s, < 1 h)")
     print(f"rpf / dqn throughput ratio: {out['rpf'] / out['dqn']:.2f}")

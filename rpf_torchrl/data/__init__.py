@@ -5,7 +5,8 @@ from rpf_torchrl.data.bootstrap import (
     MASK_KEY,
     BootstrapReplayBuffer,
     BootstrapSampler,
+    BootstrapStorage,
     make_bootstrap_replay_buffer,
 )
 
-__all__ = ["BITS_KEY", "MASK_KEY", "BootstrapReplayBuffer", "BootstrapSampler", "make_bootstrap_replay_buffer"]
+__all__ = ["BITS_KEY", "MASK_KEY", "BootstrapReplayBuffer", "BootstrapSampler", "BootstrapStorage", "make_bootstrap_replay_buffer"]

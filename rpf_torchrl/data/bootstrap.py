@@ -5,7 +5,8 @@ added to ``m_k`` with probability ``p_add``, and member ``k`` trains on mini-bat
 from ``m_k``. As the paper notes, this can be done with negligibly more memory than one shared buffer;
 :class:`BootstrapReplayBuffer` does exactly that:
 
-* **one** shared :class:`~torchrl.data.LazyTensorStorage` holds every transition once, together with
+* **one** shared :class:`BootstrapStorage` (TorchRL's ``LazyTensorStorage`` with a gather-only read,
+  see its docstring) holds every transition once, together with
   its ``bootstrap_mask`` ``[K]`` bool drawn ``~ Bernoulli(p_add)`` per member at :meth:`extend` time
   (``mask[k]`` is "this transition is in ``m_k``"); the mask is the only memory beyond a plain buffer.
   For ``K <= 63`` it is stored bit-packed in one integer per transition (key ``bootstrap_bits``:
@@ -30,22 +31,6 @@ K > 63), ``index`` (TorchRL's storage index).
 (e.g. ``observation`` ``[K, M, 27]``), ``bootstrap_mask`` ``[K, M, K]`` and ``index`` ``[K, M]``
 (int64 storage indices).
 
-Packed sample cache (optional, only with ``sample_keys``): :meth:`~BootstrapReplayBuffer.sample` of a
-large buffer is dominated by one scattered gather per returned key. With ``sample_keys`` the buffer
-therefore keeps, by default, a byte-exact *copy* of those keys' rows side by side in one contiguous
-``[capacity, D]`` buffer (:class:`_PackedRows`; each field's raw bytes, no value conversion), so that a
-sample is ONE row gather plus a view per key; the indices, values and dtypes returned are exactly those
-of the generic path (the returned tensors are views of one ``[K, M, D]`` block instead of separate
-contiguous tensors). It costs ``D`` bytes per storage slot: for the loss keys (``observation``,
-``action``, ``("next", ...)`` observation / action_mask / reward / done / terminated) D = 240 bytes,
-i.e. about 120 MB at the paper's capacity of 500k, on top of the transitions themselves. It is a cache,
-not part of the replay memory: the paper's "negligible memory beyond a plain buffer" is about the
-bootstrap masks (2 bytes per transition), which is unchanged, and the cache is off without
-``sample_keys`` or with ``packed_cache=False``. It is kept in sync by :meth:`~BootstrapReplayBuffer.extend`
-and :meth:`~BootstrapReplayBuffer.set_bootstrap_mask`, and rebuilt (once, O(N)) whenever a cached
-storage leaf was replaced or written any other way (``loads``, ``load_state_dict``, direct storage
-writes: detected through the tensors' identities and version counters); it is never saved.
-
 Reproducibility: two ``torch.Generator`` s, both derived from ``seed`` — the buffer's generator
 (TorchRL's ``generator=``, used by the sampler) and the sampler's mask generator. Neither touches the
 global RNG. Both states are saved by :meth:`~torchrl.data.ReplayBuffer.dumps` /
@@ -57,7 +42,6 @@ from __future__ import annotations
 
 import json
 import math
-import mmap
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Sequence
@@ -69,7 +53,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
-__all__ = ["BootstrapSampler", "BootstrapReplayBuffer", "check_memmap_sizes", "make_bootstrap_replay_buffer"]
+__all__ = ["BootstrapSampler", "BootstrapStorage", "BootstrapReplayBuffer", "check_memmap_sizes", "make_bootstrap_replay_buffer"]
 
 MASK_KEY = "bootstrap_mask"
 BITS_KEY = "bootstrap_bits"
@@ -125,8 +109,7 @@ class BootstrapSampler(Sampler):
         max_rounds (int): rejection rounds before the exact fallback. Default 8.
 
     >>> from tensordict import TensorDict
-    >>> from torchrl.data import LazyTensorStorage
-    >>> storage = LazyTensorStorage(100)
+    >>> storage = BootstrapStorage(100)
     >>> sampler = BootstrapSampler(num_members=3, p_add=0.5, mask_seed=0)
     >>> masks = sampler.draw_masks(50)
     >>> storage.set(torch.arange(50), TensorDict({sampler.storage_key: sampler.encode(masks)}, batch_size=[50]))
@@ -215,12 +198,9 @@ class BootstrapSampler(Sampler):
     def _stored_masks(self, storage: Storage) -> torch.Tensor:
         # The storage's full-capacity mask tensor (a view, no copy); only candidates' entries are read.
         key = self.storage_key
-        data = getattr(storage, "_storage", None)
-        if not isinstance(data, TensorDictBase):
-            raise TypeError(
-                f"BootstrapSampler needs a TensorDict tensor storage (e.g. LazyTensorStorage), got {type(storage).__name__}"
-            )
-        stored = _leaf(data, (key,))
+        if not isinstance(storage, BootstrapStorage):
+            raise TypeError(f"BootstrapSampler needs a BootstrapStorage, got {type(storage).__name__}")
+        stored = storage.leaf(key)
         if stored is None:
             raise KeyError(
                 f"storage has no {key!r} entry: fill it through BootstrapReplayBuffer.extend, which draws the masks"
@@ -360,6 +340,64 @@ class BootstrapSampler(Sampler):
         return f"{type(self).__name__}(num_members={self.num_members}, p_add={self.p_add})"
 
 
+class BootstrapStorage(LazyTensorStorage):
+    """TorchRL's :class:`~torchrl.data.LazyTensorStorage` whose reads gather only the keys asked for and
+    return the bit-packed bootstrap masks as ``bootstrap_mask`` ``[*I, K]`` bool.
+
+    :meth:`get` is what :meth:`~torchrl.data.ReplayBuffer.sample` calls with the sampler's index: for
+    a tensor index ``[*I]`` (the member-aligned ``[K, M]``) every selected leaf ``[N, *S]`` is gathered
+    with the one op of least fixed cost for its shape (``take``, ``embedding`` or ``index_select``),
+    ``[*I, *S]``, instead of indexing the whole nested TensorDict (about 3x more at the paper's sizes,
+    where the few gathered rows make per-op overheads dominate). Other indices (ints, slices) go
+    through :meth:`LazyTensorStorage.get <torchrl.data.LazyTensorStorage.get>`; both return the same
+    keys, values and dtypes. Writes, ``dumps`` / ``loads`` and ``state_dict`` are TorchRL's.
+
+    Keyword Args:
+        max_size (int): capacity.
+        keys (list of NestedKey, optional): stored keys a read returns (``None``: every stored key but
+            the writer's ``index``, which ``ReplayBuffer.sample`` sets itself).
+        mask_codec (BootstrapSampler, optional): decodes the stored masks (its ``storage_key``) to
+            ``bootstrap_mask``; ``None``: stored values are returned as they are.
+        **kwargs: forwarded to :class:`~torchrl.data.LazyTensorStorage`.
+    """
+
+    def __init__(self, max_size: int, *, keys: Sequence[NestedKey] | None = None, mask_codec=None, **kwargs) -> None:
+        super().__init__(max_size, **kwargs)
+        self.keys = None if keys is None else [unravel_key(k) for k in keys]
+        self.mask_codec = mask_codec
+
+    def leaf(self, key: NestedKey) -> torch.Tensor | None:
+        """The full-capacity stored tensor of ``key`` (a view, no copy), or ``None`` if nothing was stored
+        under it yet. Rows ``[len(self), capacity)`` are unwritten."""
+        data = self._storage  # LazyTensorStorage's TensorDict (None until the first write)
+        return None if data is None else data.get(key, None)
+
+    def _read_keys(self) -> list:
+        codec = self.mask_codec
+        keys = self.keys
+        if keys is None:
+            keys = [] if self._storage is None else list(self._storage.keys(include_nested=True, leaves_only=True))
+            keys = [k for k in keys if k != "index"]
+        elif codec is not None:
+            keys = [codec.storage_key if k == MASK_KEY else k for k in keys]
+        return list(dict.fromkeys(keys))
+
+    def get(self, index):
+        codec = self.mask_codec
+        if not isinstance(index, torch.Tensor) or index.dtype == torch.bool or self._storage is None:
+            data = super().get(index).select(*self._read_keys(), strict=False)
+        else:
+            flat, views, out = index.reshape(-1), {}, {}
+            for key in self._read_keys():
+                value = self.leaf(key)
+                if value is not None:
+                    out[key] = _gather_rows(value, index, flat, views)
+            data = TensorDict(out, batch_size=index.shape)
+        if codec is not None and codec.packed and codec.storage_key in data.keys():
+            data.set(MASK_KEY, codec.decode(data.pop(codec.storage_key)))
+        return data
+
+
 class BootstrapReplayBuffer(TensorDictReplayBuffer):
     """Shared-storage bootstrapped replay memory; :meth:`sample` returns a member-aligned ``[K, M]`` batch.
 
@@ -381,16 +419,11 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             Defaults ``("next", "truncated")``, ``("next", "terminated")``.
         sample_keys (list of NestedKey, optional): keys :meth:`sample` returns (plus ``index``);
             ``None`` (default) returns every stored key. Everything is stored either way; restricting
-            the sample to what the loss reads (``loss.in_keys``) saves memory traffic per update, and
-            (by default) turns on the packed sample cache, see ``packed_cache``.
-        packed_cache (bool, optional): keep the packed copy of the ``sample_keys`` rows that makes
-            :meth:`sample` one gather (module docstring, "Packed sample cache"). ``None`` (default): on
-            with ``sample_keys`` for an in-memory storage (not memory-mapped or shared between
-            processes, whose writes this process would not see); ``True``: on with ``sample_keys`` for
-            any TensorDict tensor storage; ``False``: off. Never changes what :meth:`sample` returns.
-        storage (Storage, optional): replaces the default ``LazyTensorStorage(capacity)`` (must be a
-            TensorDict tensor storage, e.g. ``LazyMemmapStorage``).
+            the sample to what the loss reads (``loss.in_keys``) saves memory traffic per update.
         **kwargs: forwarded to :class:`~torchrl.data.TensorDictReplayBuffer` (e.g. ``transform``).
+            The buffer builds its own storage (a :class:`BootstrapStorage`), sampler, writer and
+            generator, and never prefetches (``prefetch`` is refused: a prefetch queue is pickled by
+            ``dumps``).
 
     >>> from tensordict import TensorDict
     >>> rb = BootstrapReplayBuffer(capacity=1000, num_members=4, batch_size=8, seed=0)
@@ -417,17 +450,13 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         truncated_key: NestedKey = ("next", "truncated"),
         terminated_key: NestedKey = ("next", "terminated"),
         sample_keys: Sequence[NestedKey] | None = None,
-        packed_cache: bool | None = None,
-        storage: Storage | None = None,
         **kwargs,
     ) -> None:
-        if packed_cache is not None and not isinstance(packed_cache, bool):
-            raise ValueError(f"packed_cache must be None, True or False, got {packed_cache!r}")
         capacity = _check_int("capacity", capacity, 1)
         num_members = _check_int("num_members", num_members, 1)
         p_add = _check_p_add(p_add)
         batch_size = _check_int("batch_size", batch_size, 1)
-        for forbidden in ("sampler", "generator", "writer"):
+        for forbidden in ("storage", "sampler", "generator", "writer", "prefetch"):
             if forbidden in kwargs:
                 raise TypeError(f"BootstrapReplayBuffer builds its own {forbidden}; do not pass {forbidden}=")
         if seed is None:
@@ -442,177 +471,34 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         self.drop_truncated = bool(drop_truncated)
         self.truncated_key = truncated_key
         self.terminated_key = terminated_key
-        self.sample_keys = None if sample_keys is None else list(dict.fromkeys(sample_keys))
-        self.packed_cache = packed_cache
         sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed)
-        self._storage_mask_key = sampler.storage_key
         super().__init__(
-            storage=storage if storage is not None else LazyTensorStorage(capacity),
+            storage=BootstrapStorage(capacity, keys=sample_keys, mask_codec=sampler),
             sampler=sampler,
             batch_size=batch_size,
             generator=_new_generator(sample_seed),
             **kwargs,
         )
 
+    @property
+    def sample_keys(self) -> list | None:
+        """The keys :meth:`sample` returns (plus ``index``); ``None``: every stored key. Settable."""
+        keys = self.storage.keys
+        return None if keys is None else list(keys)
+
+    @sample_keys.setter
+    def sample_keys(self, keys: Sequence[NestedKey] | None) -> None:
+        self.storage.keys = None if keys is None else list(dict.fromkeys(unravel_key(k) for k in keys))
+
     def get_bootstrap_mask(self, index: torch.Tensor | None = None) -> torch.Tensor:
         """Stored masks as bool: ``[len(self), K]`` (``index=None``) or ``[*index.shape, K]``."""
-        stored = self._sampler._stored_masks(self._storage)
-        return self._sampler.decode(stored[: len(self)] if index is None else stored[index])
+        stored = self.sampler._stored_masks(self.storage)
+        return self.sampler.decode(stored[: len(self)] if index is None else stored[index])
 
     def set_bootstrap_mask(self, index: torch.Tensor, mask: torch.Tensor) -> None:
         """Overwrite the masks of stored transitions ``index`` with ``mask`` ``[*index.shape, K]`` bool."""
-        stored = self._sampler._stored_masks(self._storage)
-        packed = self._packed_in_sync()
-        stored[index] = self._sampler.encode(mask)
-        # any other index (a slice, ...): the cache no longer matches and is rebuilt at the next sample
-        tensor = isinstance(index, torch.Tensor)
-        if packed is not None and tensor and (index.dtype != torch.bool or index.dim() == 1):
-            rows = index.nonzero().view(-1) if index.dtype == torch.bool else index.reshape(-1).to(torch.long)
-            self._packed_after_write(packed, rows)
-
-    def _sample_key_selection(self) -> list | None:
-        if self.sample_keys is None:
-            return None
-        return [self._storage_mask_key if k == MASK_KEY else k for k in self.sample_keys]
-
-    def _decode_masks(self, data: TensorDictBase) -> TensorDictBase:
-        # member-aligned [K, M] packed ints -> bootstrap_mask [K, M, K] bool
-        if self._sampler.packed and BITS_KEY in data.keys():
-            data.set(MASK_KEY, self._sampler.decode(data.pop(BITS_KEY)))
-        return data
-
-    def _lean(self) -> bool:
-        # The lean sampling path handles the plain case: no transform, sample unit, pinned memory,
-        # prefetch, generation tracking or pending conditional updates; otherwise TorchRL's own path.
-        transform = self._transform
-        return not (
-            self._sample_unit is not None
-            or self._pin_memory
-            or self._prefetch
-            or self._sample_dependency is not None
-            or (transform is not None and len(transform))
-            or self._writer.tracks_generations
-            or not isinstance(getattr(self._storage, "_storage", None), TensorDictBase)
-        )
-
-    def sample(self, batch_size: int | None = None, return_info: bool = False, **kwargs):
-        """Member-aligned batch ``[K, batch_size]`` (default ``batch_size`` from the constructor).
-
-        Row ``k``: ``batch_size`` transitions drawn uniformly with replacement from member ``k``'s
-        memory. Returns every stored key (or ``sample_keys``) plus ``index`` ``[K, M]``; with
-        ``return_info=True`` also the info dict (``{"index": ...}``).
-        """
-        if kwargs or not self._lean():
-            return super().sample(batch_size, return_info=return_info, **kwargs)
-        data, info = self._lean_sample(self._batch_size if batch_size is None else batch_size)
-        return (data, info) if return_info else data
-
-    def _sample(self, batch_size: int) -> tuple[TensorDictBase, dict]:
-        # Called by TorchRL's ReplayBuffer.sample (the generic path) only.
-        if self._lean():
-            return self._lean_sample(batch_size)
-        keys = self._sample_key_selection()
-        data, info = super()._sample(batch_size)
-        if keys is not None:
-            data = data.select(*keys, "index", strict=False)
-        return self._decode_masks(data), info
-
-    def _lean_sample(self, batch_size: int) -> tuple[TensorDictBase, dict]:
-        # Lean path: one gather per (selected) stored leaf with the [K, M] index (see _gather_rows),
-        # assembled into a TensorDict directly. TorchRL's generic path (advanced indexing of
-        # the whole TensorDict with a 2-D index, collate, info handling) costs several times more;
-        # it is kept for the features _lean() excludes. With sample_keys, the keys' paths are
-        # resolved once (cached per key list) and the leaves are read straight from the storage's
-        # (nested) TensorDict each call, so a storage whose leaves were replaced (loads, ...) is read
-        # correctly. With sample_keys and the packed cache (_PackedRows, see the module docstring) the
-        # per-leaf gathers are replaced by one gather of the packed rows and a view per key: the same
-        # index, the same values.
-        with self._replay_lock, self._write_lock:
-            index, info = self._sampler.sample(self._storage, batch_size)
-            info["index"] = index
-            K, M = index.shape
-            flat = index.view(-1)
-            stored = self._storage._storage
-            paths = self._sample_paths()
-            packed = None if paths is None or self.packed_cache is False else self._packed_rows(stored, paths)
-            if packed is not None:
-                tree, decode = packed.gather(index), None
-                if BITS_KEY in tree and self._sampler.packed:
-                    decode = tree.pop(BITS_KEY)
-                leaves = ()
-            elif paths is None:
-                leaves = list(stored.items(include_nested=True, leaves_only=True))
-            else:
-                leaves = [(path, _leaf(stored, path)) for path in paths]
-            if packed is None:
-                tree: dict = {}
-                decode = None
-            views: dict = {}
-            for key, value in leaves:
-                if value is None:
-                    continue
-                key = (key,) if isinstance(key, str) else key
-                out = _gather_rows(value, index, flat, views)
-                if key == (BITS_KEY,) and self._sampler.packed:
-                    decode = out
-                    continue
-                node = tree
-                for part in key[:-1]:
-                    node = node.setdefault(part, {})
-                node[key[-1]] = out
-        tree["index"] = index
-        if decode is not None:  # member-aligned [K, M] packed ints -> bootstrap_mask [K, M, K] bool
-            tree[MASK_KEY] = self._sampler.decode(decode)
-        data = _tensordict_from_tree(tree, torch.Size([K, M]), stored.device)
-        return data, info
-
-    def _sample_paths(self) -> list | None:
-        # sample_keys as tuple paths (bootstrap_mask -> the storage's mask key), cached per key list;
-        # sample_keys is a public attribute, so the cache is checked against its current value.
-        keys = self.sample_keys
-        if keys is None:
-            return None
-        cache = self.__dict__.get("_sample_paths_cache")
-        if cache is not None and cache[0] == keys:
-            return cache[1]
-        paths = []
-        for key in self._sample_key_selection():
-            key = unravel_key(key)
-            path = (key,) if isinstance(key, str) else key
-            if path not in paths:
-                paths.append(path)
-        self.__dict__["_sample_paths_cache"] = (list(keys), paths)
-        return paths
-
-    def _packed_rows(self, stored: TensorDictBase, paths: list) -> "_PackedRows | None":
-        # The packed cache of ``paths``, (re)built if missing or stale; None if it cannot be used.
-        leaves = tuple(_leaf(stored, path) for path in paths)
-        packed = self.__dict__.get("_packed_rows_cache")
-        if packed is not None and packed.paths is paths and packed.matches(leaves):
-            return packed if packed.usable else None
-        packed = _PackedRows(paths, leaves, len(self._storage), strict=self.packed_cache is None)
-        self.__dict__["_packed_rows_cache"] = packed
-        return packed if packed.usable else None
-
-    def _packed_in_sync(self) -> "_PackedRows | None":
-        # The packed cache, if it exists and matches the storage now (checked before a write).
-        packed = self.__dict__.get("_packed_rows_cache")
-        if packed is None or not packed.usable or self.packed_cache is False:
-            return None
-        stored = getattr(self._storage, "_storage", None)
-        if not isinstance(stored, TensorDictBase):
-            return None
-        if packed.paths is not self._sample_paths():
-            return None
-        if not packed.matches(tuple(_leaf(stored, path) for path in packed.paths)):
-            return None
-        return packed
-
-    def _packed_after_write(self, packed: "_PackedRows", index: torch.Tensor) -> None:
-        # After a write of storage rows ``index`` to a storage the cache matched: copy those rows in.
-        leaves = tuple(_leaf(self._storage._storage, path) for path in packed.paths)
-        if not packed.write(leaves, index):
-            self.__dict__.pop("_packed_rows_cache", None)  # leaves replaced: rebuilt at the next sample
+        stored = self.sampler._stored_masks(self.storage)
+        stored[index] = self.sampler.encode(mask)
 
     def _drop_timeouts(self, data: TensorDictBase) -> TensorDictBase:
         """Remove ``truncated & ~terminated`` rows, vectorised (one boolean index over the batch)."""
@@ -648,12 +534,9 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             return torch.zeros(0, dtype=torch.long)
         # shallow copy: our keys never land in the caller's td; a mask from an earlier sample is dropped
         data = data.exclude(MASK_KEY, BITS_KEY)
-        data.set(self._sampler.storage_key, self._sampler.encode(self._sampler.draw_masks(n)))
-        packed = self._packed_in_sync()
-        index = super().extend(data, update_priority=False)
-        if packed is not None:
-            self._packed_after_write(packed, index.reshape(-1))
-        return index
+        sampler = self.sampler
+        data.set(sampler.storage_key, sampler.encode(sampler.draw_masks(n)))
+        return super().extend(data, update_priority=False)
 
     def add(self, data: TensorDictBase) -> int:
         """Store one transition (batch ``[]``); same rules as :meth:`extend`. Returns its index or -1 if dropped."""
@@ -663,8 +546,6 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
     def dumps(self, path) -> None:
         """TorchRL's :meth:`~torchrl.data.ReplayBuffer.dumps` (memmaps, JSON metadata, the sampler's and the
         generator's states as tensors) without the pickled prefetch queue: this buffer never prefetches."""
-        if self._prefetch:
-            raise ValueError("BootstrapReplayBuffer.dumps does not save a prefetch queue (prefetch must be off)")
         super().dumps(path)
         (Path(path) / "prefetch.pkl").unlink(missing_ok=True)
 
@@ -679,157 +560,11 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         check_memmap_sizes(path)
         super().loads(path)
 
-    def __getstate__(self) -> dict[str, Any]:
-        # the packed cache is derived data: never pickled (rebuilt at the first sample)
-        state = super().__getstate__()
-        state.pop("_packed_rows_cache", None)
-        return state
-
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(size={len(self)}, capacity={self.capacity}, num_members={self.num_members}, "
             f"p_add={self.p_add}, batch_size={self.batch_size}, drop_truncated={self.drop_truncated})"
         )
-
-
-class _PackedRows:
-    """Byte-exact packed copy of some storage leaves' rows: one ``[capacity, D]`` buffer, one gather a sample.
-
-    Field ``f`` (a leaf ``[capacity, *S]`` of any fixed-size dtype) occupies bytes ``[off_f, off_f +
-    nbytes_f)`` of every row, its raw bytes (no conversion: every dtype and value is kept exactly).
-    Fields are laid out by decreasing item size, so each starts at a multiple of its item size, and
-    the row is padded to a multiple of 8 bytes; the buffer is int64 ``[capacity, D / 8]`` (an integer
-    type: the copy is bit-exact). :meth:`gather` copies the ``K * M`` sampled rows with one
-    ``torch.embedding`` (an index_select over rows, shaped like the index) and returns each field as a
-    view ``[K, M, *S]`` of its bytes, reinterpreted (``Tensor.view(dtype)``) as the leaf's dtype, so the
-    values are those of ``leaf[index]`` exactly.
-
-    Staleness: the leaves' identities and version counters (``Tensor._version``, bumped by every
-    in-place write) are recorded whenever the buffer is brought up to date; :meth:`matches` compares them.
-    """
-
-    CHUNK = 1 << 16  # rows per step of the initial build (bounds its temporary memory)
-
-    def __init__(self, paths: list, leaves: tuple, n: int, *, strict: bool) -> None:
-        self.paths = paths
-        self.leaves = leaves
-        self.versions = None
-        self.usable = self._layout(leaves, strict)
-        if self.usable:
-            capacity = self.capacity
-            self.buffer = _empty_rows(capacity, self.row_bytes // 8)
-            self.bytes = self.buffer.view(torch.uint8)
-            for start in range(0, n, self.CHUNK):
-                self._copy_rows(leaves, start, min(n, start + self.CHUNK))
-        self.versions = self._versions(leaves)
-
-    @staticmethod
-    def _versions(leaves: tuple):
-        try:
-            return tuple(-1 if leaf is None else leaf._version for leaf in leaves)
-        except RuntimeError:  # inference tensors have no version counter: the cache cannot track them
-            return None
-
-    def _layout(self, leaves: tuple, strict: bool) -> bool:
-        present = [(i, leaf) for i, leaf in enumerate(leaves) if leaf is not None]
-        if not present or self._versions(leaves) is None:
-            return False
-        capacity = present[0][1].shape[0]
-        for _, leaf in present:
-            if (
-                type(leaf) is not torch.Tensor
-                and (strict or not isinstance(leaf, torch.Tensor))  # MemoryMappedTensor: not in auto mode
-                or leaf.dim() == 0
-                or leaf.shape[0] != capacity
-                or leaf.device.type != "cpu"
-                or leaf.is_complex()
-                or leaf.layout != torch.strided
-                or leaf.requires_grad
-                or (strict and leaf.is_shared())
-            ):
-                return False
-        self.capacity = capacity
-        # decreasing item size: every field starts at a multiple of its own item size
-        order = sorted(present, key=lambda p: -p[1].element_size())
-        offset, places = 0, {}
-        for i, leaf in order:
-            nbytes = leaf[0].numel() * leaf.element_size()
-            places[i] = (offset, nbytes)
-            offset += nbytes
-        self.row_bytes = max(8, -(-offset // 8) * 8)
-        # (path, byte offset, bytes, dtype, trailing shape, item offset, items), in ``paths`` order
-        self.fields = []
-        for i, leaf in present:
-            offset, nbytes = places[i]
-            size = leaf.element_size()
-            shape = tuple(leaf.shape[1:])
-            self.fields.append((self.paths[i], offset, nbytes, leaf.dtype, shape, offset // size, nbytes // size))
-        # (position in ``leaves``, byte offset, bytes), in row order, for writing
-        self.layout = sorted(((i, *places[i]) for i, _ in present), key=lambda f: f[1])
-        return True
-
-    def _copy_rows(self, leaves: tuple, start: int, stop: int) -> None:
-        # buffer rows [start, stop) <- the fields' bytes of storage rows [start, stop), field by field
-        n = stop - start
-        rows = self.bytes[start:stop]
-        for i, offset, nbytes in self.layout:
-            values = leaves[i][start:stop].reshape(n, -1).contiguous()
-            rows[:, offset : offset + nbytes].copy_(values.view(torch.uint8))
-
-    def _pack(self, leaves: tuple, index: torch.Tensor) -> torch.Tensor:
-        # [n, row_bytes] uint8: the fields' bytes of storage rows ``index``
-        n = index.numel()
-        parts = [leaves[i].index_select(0, index).reshape(n, -1).view(torch.uint8) for i, _, _ in self.layout]
-        place = self.layout[-1][1] + self.layout[-1][2]
-        if place < self.row_bytes:
-            parts.append(torch.zeros(n, self.row_bytes - place, dtype=torch.uint8))
-        return torch.cat(parts, dim=1)
-
-    def matches(self, leaves: tuple) -> bool:
-        if self.versions is None:
-            return False
-        for leaf, mine, version in zip(leaves, self.leaves, self.versions):
-            if leaf is not mine or (leaf is not None and leaf._version != version):
-                return False
-        return True
-
-    def write(self, leaves: tuple, index: torch.Tensor) -> bool:
-        # Copy storage rows ``index`` in after a write; False if the leaves were replaced (rebuild).
-        if any(a is not b for a, b in zip(leaves, self.leaves)):
-            return False
-        n = index.numel()
-        if n:
-            index = index.to(torch.long)
-            start = int(index[0])
-            if start + n - 1 == int(index[-1]) and torch.equal(index, torch.arange(start, start + n)):
-                self._copy_rows(leaves, start, start + n)  # the usual case: one run of the circular writer
-            else:
-                self.bytes.index_copy_(0, index, self._pack(leaves, index))
-        self.versions = self._versions(leaves)
-        return self.versions is not None
-
-    def gather(self, index: torch.Tensor) -> dict:
-        # {path: leaf[index]} as a nested dict of views of one [K, M, row_bytes] gather
-        K, M = index.shape
-        rows = torch.embedding(self.buffer, index)  # [K, M, row_bytes // 8] int64: one op for the whole gather
-        typed = {torch.int64: rows}
-        tree: dict = {}
-        for path, _, _, dtype, shape, start, items in self.fields:
-            # the [K, M, row_bytes // itemsize] typed view of the rows, shared by the fields of one dtype
-            view = typed.get(dtype)
-            if view is None:
-                view = typed[dtype] = rows.view(dtype)
-            if not shape:  # [K, M]
-                out = view[..., start]
-            elif len(shape) == 1:  # [K, M, items]
-                out = view[..., start : start + items]
-            else:
-                out = view[..., start : start + items].view(K, M, *shape)
-            node = tree
-            for part in path[:-1]:
-                node = node.setdefault(part, {})
-            node[path[-1]] = out
-        return tree
 
 
 def check_memmap_sizes(folder) -> None:
@@ -853,21 +588,6 @@ def check_memmap_sizes(folder) -> None:
             if size != expected:
                 raise ValueError(f"{file} has {'no file' if size is None else f'{size} bytes'}; "
                                  f"its shape {entry['shape']} ({entry['dtype']}) needs {expected} bytes")
-
-
-def _empty_rows(rows: int, words: int) -> torch.Tensor:
-    # [rows, words] int64 (zeros), for the packed cache. A large one is an anonymous mapping advised to
-    # use transparent huge pages where the OS has them: the sampled rows are scattered over the whole
-    # buffer, so with 4 KiB pages nearly every row is also a TLB miss (about 15 % of a cold gather).
-    nbytes = rows * words * 8
-    if nbytes >= 1 << 22:
-        try:
-            buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-            buf.madvise(mmap.MADV_HUGEPAGE)
-            return torch.frombuffer(buf, dtype=torch.int64).view(rows, words)  # keeps ``buf`` alive
-        except (AttributeError, OSError, ValueError):  # no mmap flags / madvise / THP here
-            pass
-    return torch.zeros(rows, words, dtype=torch.int64)
 
 
 def _take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -894,28 +614,6 @@ def _gather_rows(value: torch.Tensor, index: torch.Tensor, flat: torch.Tensor, v
         if value.dim() == 2:  # [N, D]: embedding lookup = index_select(0) + view, in one call
             return torch.embedding(value, index)
     return value.index_select(0, flat).view(*index.shape, *value.shape[1:])
-
-
-def _leaf(td: TensorDictBase, path: tuple):
-    # td.get(path, None), straight from the plain TensorDicts' own dicts (what TensorDict.get returns
-    # for them, minus its key handling, which costs more than the gather of a small leaf).
-    node = td
-    for part in path:
-        if type(node) is not TensorDict:
-            return td.get(path, None)
-        node = node._tensordict.get(part)
-        if node is None:
-            return None
-    return node
-
-
-def _tensordict_from_tree(tree: dict, batch_size: torch.Size, device) -> TensorDictBase:
-    # Nested dict of already-shaped tensors -> TensorDict, without re-validating every leaf
-    # (TensorDict._new_unsafe; the public constructor re-checks shapes and costs ~3x more here).
-    source = {
-        k: _tensordict_from_tree(v, batch_size, device) if isinstance(v, dict) else v for k, v in tree.items()
-    }
-    return TensorDict._new_unsafe(source=source, batch_size=batch_size, device=device)
 
 
 def make_bootstrap_replay_buffer(

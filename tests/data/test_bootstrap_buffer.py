@@ -8,7 +8,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from rpf_torchrl.data import BootstrapReplayBuffer, BootstrapSampler
+from tensordict.utils import unravel_key
+from torchrl.data import LazyTensorStorage
+
+from rpf_torchrl.data import BITS_KEY, BootstrapReplayBuffer, BootstrapSampler
 
 
 def transitions(n: int, *, start: int = 0, truncated=None, terminated=None) -> TensorDict:
@@ -40,7 +43,7 @@ def transitions(n: int, *, start: int = 0, truncated=None, terminated=None) -> T
 
 
 def stored_ids(rb) -> torch.Tensor:
-    return rb.storage._storage["observation"][: len(rb), 0].long()
+    return rb.storage.leaf("observation")[: len(rb), 0].long()
 
 
 def stored_mask(rb) -> torch.Tensor:
@@ -53,7 +56,7 @@ def test_sample_is_member_aligned_and_only_from_own_subset(K):
     rb.extend(transitions(300))
     mask = stored_mask(rb)
     assert mask.shape == (300, K) and mask.dtype == torch.bool
-    assert rb.storage._storage[rb.sampler.storage_key].dtype == {5: torch.int16, 20: torch.int32, 70: torch.bool}[K]
+    assert rb.storage.leaf(rb.sampler.storage_key).dtype == {5: torch.int16, 20: torch.int32, 70: torch.bool}[K]
     for _ in range(20):
         batch = rb.sample()
         assert batch.batch_size == torch.Size([K, 16])
@@ -64,7 +67,7 @@ def test_sample_is_member_aligned_and_only_from_own_subset(K):
             assert mask[batch["index"][k], k].all()  # row k only from m_k
             assert batch["bootstrap_mask"][k, :, k].all()
         # the returned data are the stored transitions at those indices
-        assert torch.equal(batch["observation"], rb.storage._storage["observation"][batch["index"]])
+        assert torch.equal(batch["observation"], rb.storage.leaf("observation")[batch["index"]])
 
 
 def test_other_keys_pass_through_untouched_and_input_not_modified():
@@ -86,7 +89,7 @@ def test_sample_keys_restricts_the_returned_keys():
     batch = rb.sample()
     assert set(batch.keys(True, True)) == {"observation", "action", ("next", "observation"), ("next", "reward"), "index"}
     assert batch["observation"].shape == (2, 4, 27)
-    assert torch.equal(batch["observation"], rb.storage._storage["observation"][batch["index"]])
+    assert torch.equal(batch["observation"], rb.storage.leaf("observation")[batch["index"]])
 
 
 def _chi2_critical(df: int, alpha: float) -> float:
@@ -327,21 +330,6 @@ def test_sampler_state_mismatch_is_an_error():
         b.load_state_dict(a.state_dict())
 
 
-def test_lean_sampling_path_equals_torchrl_generic_path():
-    a = BootstrapReplayBuffer(capacity=200, num_members=3, batch_size=8, seed=14)
-    b = BootstrapReplayBuffer(capacity=200, num_members=3, batch_size=8, seed=14)
-    b._lean = lambda: False  # force TorchRL's own ReplayBuffer.sample path
-    for rb in (a, b):
-        rb.extend(transitions(150))
-    for _ in range(3):
-        x, y = a.sample(), b.sample()
-        assert x.batch_size == y.batch_size == torch.Size([3, 8])
-        assert set(x.keys(True, True)) == set(y.keys(True, True))
-        assert (x == y).all()
-    x, info = a.sample(return_info=True)
-    assert torch.equal(info["index"], x["index"])
-
-
 def test_mask_encoding_round_trip_and_set_get():
     for K in [1, 10, 15, 16, 31, 32, 63, 64]:
         sampler = BootstrapSampler(num_members=K, p_add=0.5, mask_seed=K)
@@ -364,7 +352,7 @@ def test_a_sampled_batch_can_be_stored_again_with_fresh_masks():
     batch = rb.sample()[0]  # member 0's row, with its bootstrap_mask [4, 3] and index
     index = rb.extend(batch)
     assert index.shape == (4,) and len(rb) == 24
-    assert "bootstrap_mask" not in rb.storage._storage.keys()  # K <= 63: only the packed entry
+    assert rb.storage.leaf("bootstrap_mask") is None and rb.storage.leaf(BITS_KEY) is not None  # K <= 63: only the packed entry
 
 
 @pytest.mark.parametrize("K", [10, 20, 40, 70])  # int16 / int32 / int64 bit-packed masks, bool masks
@@ -391,7 +379,7 @@ def test_each_row_is_the_first_hits_of_its_candidate_stream(K):
     assert checked >= 25
 
 
-# ------------------------------------------------------------------ packed sample cache
+# ------------------------------------------------------------------ the storage's gather-only read
 LOSS_LIKE_KEYS = [
     "observation", "action",
     ("next", "observation"), ("next", "action_mask"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
@@ -400,62 +388,46 @@ LOSS_LIKE_KEYS = [
 
 def assert_same_batch(x, y):
     assert x.batch_size == y.batch_size
-    assert list(x.keys(True, True)) == list(y.keys(True, True))
+    assert sorted(map(str, x.keys(True, True))) == sorted(map(str, y.keys(True, True)))
     for key in x.keys(True, True):
         a, b = x[key], y[key]
         assert a.dtype == b.dtype and a.shape == b.shape, key
-        assert torch.equal(a, b), key
+        assert torch.equal(a.reshape(-1).view(torch.uint8), b.reshape(-1).view(torch.uint8)), key
 
 
-def packed_cache_of(rb):
-    return rb.__dict__.get("_packed_rows_cache")
+def torchrl_read(rb, index):
+    """What TorchRL's own LazyTensorStorage read gives for ``index``, selected and decoded like the buffer's."""
+    data = LazyTensorStorage.get(rb.storage, index)
+    keys = rb.storage._read_keys()
+    data = data.select(*keys) if rb.sample_keys is not None else data.exclude("index")
+    if rb.sampler.packed and BITS_KEY in data.keys():
+        data.set("bootstrap_mask", rb.sampler.decode(data.pop(BITS_KEY)))
+    return data
 
 
-@pytest.mark.parametrize("K", [5, 20, 70])
-@pytest.mark.parametrize("with_mask", [False, True])
-def test_packed_cache_returns_exactly_the_generic_path(K, with_mask):
-    keys = LOSS_LIKE_KEYS + (["bootstrap_mask"] if with_mask else [])
-
-    def make(packed):
-        return BootstrapReplayBuffer(capacity=120, num_members=K, batch_size=16, seed=3, sample_keys=keys,
-                                     packed_cache=packed)
-
-    a, b = make(None), make(False)
-    for step in range(6):  # wraps the circular storage (capacity 120) several times
-        for rb in (a, b):
-            rb.extend(transitions(50, start=50 * step))
-        for _ in range(2):
-            x, y = a.sample(), b.sample()
-            assert_same_batch(x, y)
-        assert packed_cache_of(a) is not None and packed_cache_of(a).usable
-        assert packed_cache_of(b) is None
-    # the mask written through set_bootstrap_mask is seen by the cache
+@pytest.mark.parametrize("K", [5, 20, 70])  # int16 / int32 bit-packed masks, bool masks
+@pytest.mark.parametrize("keys", [None, LOSS_LIKE_KEYS, LOSS_LIKE_KEYS + ["bootstrap_mask"]])
+def test_gather_read_equals_torchrl_read(K, keys):
+    rb = BootstrapReplayBuffer(capacity=120, num_members=K, batch_size=16, seed=3, sample_keys=keys)
+    for step in range(4):  # wraps the circular storage (capacity 120)
+        rb.extend(transitions(50, start=50 * step))
+        batch = rb.sample()
+        index = batch["index"]
+        assert_same_batch(batch.exclude("index"), torchrl_read(rb, index))
+        for other in (torch.tensor([3, 0, 7]), torch.tensor(5)):  # other index shapes
+            assert_same_batch(rb.storage.get(other), torchrl_read(rb, other))
+    assert_same_batch(rb.storage.get(slice(2, 9)), torchrl_read(rb, slice(2, 9)))
+    # the mask written through set_bootstrap_mask is what the next read returns
     idx = torch.arange(0, 120, 3)
     new = torch.zeros(idx.numel(), K, dtype=torch.bool)
     new[:, 0] = True
-    for rb in (a, b):
-        rb.set_bootstrap_mask(idx, new)
-    for _ in range(3):
-        assert_same_batch(a.sample(), b.sample())
+    rb.set_bootstrap_mask(idx, new)
+    assert torch.equal(rb.get_bootstrap_mask(idx), new)
+    if keys is not None and "bootstrap_mask" in keys:
+        assert torch.equal(rb.storage.get(idx)["bootstrap_mask"], new)
 
 
-def test_packed_cache_built_when_sample_keys_set_later_and_follows_their_changes():
-    a = BootstrapReplayBuffer(capacity=300, num_members=4, batch_size=8, seed=5)
-    b = BootstrapReplayBuffer(capacity=300, num_members=4, batch_size=8, seed=5, packed_cache=False)
-    for rb in (a, b):
-        rb.extend(transitions(250))
-    assert_same_batch(a.sample(), b.sample())  # no sample_keys: generic path, no cache
-    assert packed_cache_of(a) is None
-    for keys in (LOSS_LIKE_KEYS, ["observation", ("collector", "traj_ids"), "ensemble_index"], LOSS_LIKE_KEYS[:2]):
-        a.sample_keys = b.sample_keys = list(keys)
-        for _ in range(2):
-            assert_same_batch(a.sample(), b.sample())
-            for rb in (a, b):
-                rb.extend(transitions(40, start=1000))
-        assert packed_cache_of(a).usable
-
-
-def test_packed_cache_is_bit_exact_for_any_dtype_and_value():
+def test_gather_read_is_bit_exact_for_any_dtype_and_value():
     n = 64
     td = transitions(n)
     td["action"] = torch.arange(n, dtype=torch.int64) + 2**53 + 1  # not representable in float32
@@ -465,35 +437,36 @@ def test_packed_cache_is_bit_exact_for_any_dtype_and_value():
     td["wide"] = torch.randn(n, 2, 3, dtype=torch.float64)
     td["small"] = torch.randint(-100, 100, (n, 3), dtype=torch.int8)
     keys = ["observation", "action", "wide", "small", ("next", "done")]
-    a = BootstrapReplayBuffer(capacity=100, num_members=3, batch_size=8, seed=2, sample_keys=keys)
-    b = BootstrapReplayBuffer(
-        capacity=100, num_members=3, batch_size=8, seed=2, sample_keys=keys, packed_cache=False
-    )
-    for rb in (a, b):
-        rb.extend(td)
+    rb = BootstrapReplayBuffer(capacity=100, num_members=3, batch_size=8, seed=2, sample_keys=keys)
+    rb.extend(td)
     for _ in range(3):
-        x, y = a.sample(), b.sample()
-        assert packed_cache_of(a).usable
-        for key in keys:
-            u, v = x[key], y[key]
-            assert u.dtype == v.dtype and u.shape == v.shape
-            assert torch.equal(u.contiguous().view(torch.uint8), v.contiguous().view(torch.uint8)), key
+        batch = rb.sample()
+        assert_same_batch(batch.exclude("index"), torchrl_read(rb, batch["index"]))
+
+
+def test_sample_keys_set_later_are_followed():
+    rb = BootstrapReplayBuffer(capacity=300, num_members=4, batch_size=8, seed=5)
+    rb.extend(transitions(250))
+    assert "observation" in rb.sample().keys() and "bootstrap_mask" in rb.sample().keys()
+    for keys in (LOSS_LIKE_KEYS, ["observation", "ensemble_index"], LOSS_LIKE_KEYS[:2]):
+        rb.sample_keys = list(keys)
+        batch = rb.sample()
+        assert set(batch.keys(True, True)) == {unravel_key(k) for k in keys} | {"index"}
+        assert_same_batch(batch.exclude("index"), torchrl_read(rb, batch["index"]))
 
 
 @pytest.mark.parametrize("mode", ["dumps", "state_dict"])
-def test_packed_cache_save_restore_continues_identically(tmp_path, mode):
-    def make(seed, packed=None):
-        return BootstrapReplayBuffer(capacity=300, num_members=3, batch_size=8, seed=seed,
-                                     sample_keys=LOSS_LIKE_KEYS, packed_cache=packed)
+def test_save_restore_continues_identically(tmp_path, mode):
+    def make(seed):
+        return BootstrapReplayBuffer(capacity=300, num_members=3, batch_size=8, seed=seed, sample_keys=LOSS_LIKE_KEYS)
 
-    rb = make(9, packed=False)
+    rb = make(9)
     rb.extend(transitions(200))
     for _ in range(3):
         rb.sample()
     restored = make(1234)
-    restored.extend(transitions(250, start=5000))  # other data, with a cache built for it
+    restored.extend(transitions(250, start=5000))  # other data
     restored.sample()
-    assert packed_cache_of(restored).usable
     if mode == "dumps":
         rb.dumps(tmp_path / "rb")
         restored.loads(tmp_path / "rb")
@@ -504,49 +477,30 @@ def test_packed_cache_save_restore_continues_identically(tmp_path, mode):
         ia = rb.extend(transitions(60, start=1000 + 60 * step))
         ib = restored.extend(transitions(60, start=1000 + 60 * step))
         assert torch.equal(ia, ib)
-    # the cache itself is not saved: the saved state is the same with or without it
-    assert set(rb.state_dict()) == set(restored.state_dict())
 
 
-def test_packed_cache_sees_direct_storage_writes():
+def test_direct_storage_writes_are_read():
     a = BootstrapReplayBuffer(capacity=50, num_members=2, batch_size=64, seed=1, sample_keys=["observation"])
     a.extend(transitions(50))
     a.sample()
-    a.storage._storage["observation"][:] = 7.0  # bypasses extend: detected by the version counter
+    a.storage.leaf("observation")[:] = 7.0
     assert bool((a.sample()["observation"] == 7.0).all())
 
 
-def test_packed_cache_auto_is_off_for_memmap_storage(tmp_path):
-    from torchrl.data import LazyMemmapStorage
-
-    def make(packed):
-        storage = LazyMemmapStorage(100, scratch_dir=tmp_path / str(packed))
-        return BootstrapReplayBuffer(capacity=100, num_members=3, batch_size=8, seed=4, sample_keys=LOSS_LIKE_KEYS,
-                                     storage=storage, packed_cache=packed)
-
-    auto, forced, off = make(None), make(True), make(False)
-    for rb in (auto, forced, off):
-        rb.extend(transitions(80))
-    for _ in range(2):
-        x, y, z = auto.sample(), forced.sample(), off.sample()
-        assert_same_batch(x, z)
-        assert_same_batch(y, z)
-    assert not packed_cache_of(auto).usable and packed_cache_of(forced).usable
-    with pytest.raises(ValueError, match="packed_cache"):
-        BootstrapReplayBuffer(capacity=10, packed_cache=1)
+@pytest.mark.parametrize("kwarg", ["storage", "prefetch", "writer", "generator"])
+def test_own_components_and_prefetch_are_refused(kwarg):
+    with pytest.raises(TypeError, match=kwarg):
+        BootstrapReplayBuffer(capacity=10, **{kwarg: 2})
 
 
-def test_packed_cache_is_not_pickled_and_is_rebuilt():
+def test_pickle_round_trip_samples_identically():
     import pickle
 
     a = BootstrapReplayBuffer(capacity=100, num_members=3, batch_size=8, seed=6, sample_keys=LOSS_LIKE_KEYS)
     a.extend(transitions(90))
     a.sample()
-    assert "_packed_rows_cache" not in a.__getstate__()
     b = pickle.loads(pickle.dumps(a))
-    assert packed_cache_of(b) is None
     assert_same_batch(a.sample(), b.sample())
-    assert packed_cache_of(b).usable
 
 
 class _RunsCode:
