@@ -1,6 +1,7 @@
 """The off-policy training loop of the paper (Algorithm 1), for the RPF ensemble and the DQN baseline.
 
-collector (TorchRL ``Collector`` over the batched env) -> :class:`~rpf_torchrl.data.BootstrapReplayBuffer`
+exploring actor on the batched env (``env.step_and_maybe_reset``, what TorchRL's ``Collector`` does, with
+the carried state the trainer's own so that checkpoints hold it) -> :class:`~rpf_torchrl.data.BootstrapReplayBuffer`
 (with the frozen prior's values of every member at s and s', so no update runs the prior network)
 -> one update of every member per collected environment step (after ``learning_starts``)
 -> ``HardUpdate`` of the target -> evaluation every ``evaluation.interval`` steps on the fixed test
@@ -15,7 +16,7 @@ A run folder holds:
 * ``train_log.csv`` — one row per ``logger.log_interval`` steps (``train/`` and ``time/`` metrics);
 * ``agent.pt`` — the networks only (small), with the config, for :mod:`rpf_torchrl.evaluation`;
 * ``checkpoint/`` — everything needed to resume exactly (networks, target, optimiser, replay buffer,
-  counters, every RNG, the environments' state and the collector's current step), as versioned folders
+  counters, every RNG, the environments' state and the carried current step), as versioned folders
   and an atomic pointer (:class:`~rpf_torchrl.checkpoint.CheckpointStore`: tensors + JSON, no pickle);
 * the TorchRL logger's own files under ``logs/`` (always relative to the run folder);
 * ``.lock`` — held while a run trains in the folder (a second run refuses).
@@ -44,9 +45,8 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
-from torchrl.collectors import Collector
 from torchrl.envs import RewardSum, TransformedEnv
-from torchrl.envs.utils import ExplorationType
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import EGreedyModule
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
@@ -296,16 +296,9 @@ class Trainer:
         self.actor, self.egreedy = make_actor(self.net, acfg, seeds=self.seeds)
         self.buffers = [make_replay_buffer(cfg, seed=s) for s in self.seeds]
         self.loss, self.updater, self.optim = make_learner(self.net, acfg)
-        self.collector = Collector(
-            self.env,
-            self.actor,
-            frames_per_batch=S * tcfg.num_envs * tcfg.steps_per_collect,
-            total_frames=-1,
-            exploration_type=ExplorationType.RANDOM,
-            split_trajs=False,
-            track_traj_ids=False,  # trajectory ids are not used (nor stored): not tracking them saves a step's work
-            auto_register_policy_transforms=False,
-        )
+        # The state the next step starts from ([S n]): TorchRL's Collector keeps it privately, with no public
+        # way to save or restore it, so the trainer steps the env itself (see _collect) and checkpoints it.
+        self.carrier = self.env.reset()
         self.test_set = TestSet(cfg.env, cfg.evaluation)
         self.steps = 0  # environment steps of each seed
         self.updates = 0  # updates of each seed's members
@@ -338,7 +331,7 @@ class Trainer:
             "optim": optim,
             "updater_counter": self.updater.counter,
             "env": env_state,
-            "carrier": self.collector._carrier[i * n : (i + 1) * n].clone(),
+            "carrier": self.carrier[i * n : (i + 1) * n].clone(),
             "counters": {"steps": self.steps, "updates": self.updates, "episodes": self.episodes[i]},
             "wall_time": self.wall_time,
             "eval_rows": self.eval_rows[i],
@@ -370,7 +363,7 @@ class Trainer:
         env_state["_extra_state"] = {**extras[0], "rng_states": [e["rng_states"][0] for e in extras],
                                      "phases": [e["phases"][0] for e in extras]}
         self.env.base_env.load_state_dict(env_state)
-        self.collector._carrier.update(torch.cat([s["carrier"] for s in states]))
+        self.carrier = torch.cat([s["carrier"] for s in states])
         member = self._member_sampler()
         if member is not None:
             member.set_extra_state({"generator_state": [s["member_rng"] for s in states]})
@@ -496,6 +489,18 @@ class Trainer:
             rows.append(row)
         return rows
 
+    @torch.no_grad()
+    def _collect(self) -> TensorDict:
+        """``steps_per_collect`` steps of every environment row with the exploring actor: ``[S n, T]``, as a
+        TorchRL ``Collector`` batch (the actor writes its action into the carried state, then
+        ``env.step_and_maybe_reset`` steps it and resets the rows that are done)."""
+        steps = []
+        with set_exploration_type(ExplorationType.RANDOM):
+            for _ in range(self.cfg.training.steps_per_collect):
+                data, self.carrier = self.env.step_and_maybe_reset(self.actor(self.carrier))
+                steps.append(data)
+        return torch.stack(steps, -1)
+
     def _store(self, data: TensorDict) -> None:
         """Store a collector batch ``[S n, T]``: seed ``i``'s rows ``[i n, (i+1) n)`` go to its buffer,
         flattened as a single run's; with a prior, p(s) and p(s') of every member of the seed go along."""
@@ -591,10 +596,9 @@ class Trainer:
         bar = tqdm(total=tcfg.total_steps, initial=self.steps, disable=not self.cfg.logger.progress_bar,
                    unit="step", dynamic_ncols=True)
         try:
-            collect = iter(self.collector)
             while self.steps < stop_at:
                 t0 = time.perf_counter()
-                data = next(collect)
+                data = self._collect()
                 self._store(data)
                 self._record_episodes(data)
                 n_new = data.numel() // S  # per seed
@@ -620,7 +624,6 @@ class Trainer:
                     self.save_checkpoint()
         finally:
             bar.close()
-            self.collector.shutdown()
         finals = []
         for i, d in enumerate(self.dirs):
             final = dict(self.eval_rows[i][-1])

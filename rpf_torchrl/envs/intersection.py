@@ -558,6 +558,8 @@ class IntersectionEnv(EnvBase):
                 rm = r.reshape(nb, -1).any(1)
         if not self._started:
             rm = None
+        if rm is not None and not bool(rm.any()):  # no row to reset: the current state, nothing drawn
+            return self._outputs(self._observation(), False)
         if rm is None:
             rm_groups = [True] * self._n_groups
         else:

@@ -90,6 +90,8 @@ class SampleEnsembleMember(Transform):
         alone; the rows of a group that does not draw are 0 (the caller keeps their previous value)."""
         shape = tuple(shape)
         S = len(self._generators)
+        if reset_B is not None and not bool(reset_B.any()):  # no row is reset: nothing is drawn
+            return torch.zeros(shape, dtype=torch.int64, device=device)
         if S == 1:
             idx = torch.randint(0, self.num_members, shape, generator=self._generators[0], dtype=torch.int64)
             return idx if device is None else idx.to(device)

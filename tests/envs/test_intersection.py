@@ -98,6 +98,35 @@ def test_partial_reset_leaves_other_rows_untouched():
     assert torch.equal(out["observation"][0], td["observation"][0])
 
 
+@pytest.mark.parametrize("seed", [0, [0, 1, 2]])  # one generator; one per seed group
+def test_a_reset_of_no_row_returns_the_current_state_and_draws_nothing(seed):
+    # what a trainer's resume relies on (and TorchRL's Collector.reset(tensordict=...)): nothing changes
+    env = IntersectionEnv(batch_size=[6], seed=seed)
+    td = env.reset()
+    for _ in range(4):
+        td["action"] = torch.ones(6, dtype=torch.int64)
+        td = env.step(td)["next"].clone()
+    before = copy.deepcopy(env.state_dict())
+    td.set("_reset", torch.zeros(6, 1, dtype=torch.bool))
+    out = env.reset(td)
+    assert torch.equal(out["observation"], td["observation"])
+    assert torch.equal(out["action_mask"], td["action_mask"])
+    after = env.state_dict()
+    for k, v in before.items():
+        if isinstance(v, torch.Tensor):
+            assert torch.equal(after[k], v), k
+    def same(a, b):
+        if isinstance(a, torch.Tensor):
+            return torch.equal(torch.as_tensor(a), torch.as_tensor(b))
+        if isinstance(a, dict):
+            return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+        if isinstance(a, (list, tuple)):
+            return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+        return a == b
+
+    assert same(after["_extra_state"], before["_extra_state"])  # generators and phases included
+
+
 def test_give_way_never_collides_nor_enters_the_crossing():
     env = IntersectionEnv(batch_size=[128], seed=11)
     for _ in range(2):

@@ -125,3 +125,15 @@ def test_custom_key_and_validation(mock_env_cls):
 def test_single_member_always_zero(make_env):
     env = make_env((5,), k=1)
     assert (env.rollout(10, break_when_any_done=False)["ensemble_index"] == 0).all()
+
+
+@pytest.mark.parametrize("seed", [3, [3, 4]])
+def test_a_reset_of_no_row_keeps_every_index_and_draws_nothing(seed, make_env):
+    env = make_env((4,), seed=seed)
+    td = env.reset()
+    t = env.transform
+    state = [g.clone() for g in t.get_extra_state()["generator_state"]]
+    td.set("_reset", torch.zeros(4, 1, dtype=torch.bool))
+    out = env.reset(td)
+    assert torch.equal(out["ensemble_index"], td["ensemble_index"])
+    assert all(torch.equal(a, b) for a, b in zip(t.get_extra_state()["generator_state"], state))
