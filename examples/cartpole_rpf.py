@@ -37,6 +37,9 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=50_000)
     p.add_argument("--members", type=int, default=10)
     p.add_argument("--learning-starts", type=int, default=1_000)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--huber-delta", type=float, default=10.0)
+    p.add_argument("--target-interval", type=int, default=500)
     p.add_argument("--eval-every", type=int, default=2_500)
     p.add_argument("--shift-length", type=float, default=2.0)
     p.add_argument("--out", default=None)
@@ -54,7 +57,8 @@ def main(argv=None):
                               action_spec=env.action_spec)
     buffer = BootstrapReplayBuffer(capacity=50_000, num_members=a.members, p_add=0.5, batch_size=32,
                                    seed=a.seed + 2)
-    loss, target, optim = make_loss_and_updater(net, lr=1e-3, target_update_interval=500, use_action_mask=False)
+    loss, target, optim = make_loss_and_updater(net, lr=a.lr, delta=a.huber_delta,
+                                                target_update_interval=a.target_interval, use_action_mask=False)
     collector = Collector(env, actor, frames_per_batch=1, total_frames=a.steps,
                           exploration_type=ExplorationType.RANDOM, track_traj_ids=False,
                           auto_register_policy_transforms=False)

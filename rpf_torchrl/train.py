@@ -62,7 +62,7 @@ from rpf_torchrl.checkpoint import (
     save_state,
 )
 from rpf_torchrl.config import AgentConfig, Config, run_name, to_config
-from rpf_torchrl.data import BootstrapReplayBuffer
+from rpf_torchrl.data import PopulationReplayBuffer
 from rpf_torchrl.envs import IntersectionEnv, SampleEnsembleMember
 from rpf_torchrl.modules import (
     EnsembleQNetwork,
@@ -154,15 +154,16 @@ def make_actor(net: EnsembleQNetwork, agent: AgentConfig, *, seeds: list[int] | 
     return actor, egreedy
 
 
-def make_replay_buffer(cfg: Config, *, seed: int) -> BootstrapReplayBuffer:
-    """The shared replay memory with per-member bootstrap masks (one per seed of a population)."""
+def make_replay_buffer(cfg: Config, *, seeds: list[int]) -> PopulationReplayBuffer:
+    """The replay memories of a population (one per seed, each a BootstrapReplayBuffer of its seed, with
+    per-member bootstrap masks) in one storage; a single run is a population of one."""
     keys = LOSS_KEYS + (PRIOR_KEYS if cfg.agent.prior_scale > 0 else ())
-    return BootstrapReplayBuffer(
+    return PopulationReplayBuffer(
+        seeds=[s + SEED_OFFSETS["replay"] for s in seeds],
         capacity=cfg.training.replay_capacity,
         num_members=cfg.agent.num_members,
         p_add=cfg.agent.p_add,
         batch_size=cfg.agent.batch_size,
-        seed=seed + SEED_OFFSETS["replay"],
         sample_keys=keys,
     )
 
@@ -294,7 +295,7 @@ class Trainer:
         self.env = make_env(cfg, num_envs=tcfg.num_envs, seeds=self.seeds)
         self.net = EnsembleQNetwork.stack([make_network(acfg, seed=s) for s in self.seeds])
         self.actor, self.egreedy = make_actor(self.net, acfg, seeds=self.seeds)
-        self.buffers = [make_replay_buffer(cfg, seed=s) for s in self.seeds]
+        self.replay = make_replay_buffer(cfg, seeds=self.seeds)
         self.loss, self.updater, self.optim = make_learner(self.net, acfg)
         # The state the next step starts from ([S n]): TorchRL's Collector keeps it privately, with no public
         # way to save or restore it, so the trainer steps the env itself (see _collect) and checkpoints it.
@@ -399,7 +400,7 @@ class Trainer:
         for i, store in enumerate(self.checkpoints):
             def write(folder: Path, i: int = i) -> None:
                 save_state(self._seed_state(i), folder)
-                self.buffers[i].dumps(folder / "replay")
+                self.replay.dumps(i, folder / "replay")
 
             store.save(self.steps, write)
 
@@ -437,9 +438,9 @@ class Trainer:
             raise ResumeError(f"the population's checkpoints are at different steps {sorted(steps)}: "
                               f"{', '.join(str(c) for _, c in found)}")
         self._load_seed_states(states)
-        for buffer, (_, ckpt) in zip(self.buffers, found):
+        for i, (_, ckpt) in enumerate(found):
             try:
-                buffer.loads(ckpt / "replay")
+                self.replay.loads(i, ckpt / "replay")
             except (ValueError, OSError, RuntimeError) as e:
                 raise CheckpointError(f"the replay memory in {ckpt / 'replay'} cannot be loaded: {e}") from None
         # the files written after this checkpoint (by the run that was killed) are rewritten from it
@@ -512,12 +513,11 @@ class Trainer:
             p = p.view(S, 2, data.shape[1], *p.shape[1:])
             data.set(PRIOR_KEYS[0], p[:, 0])
             data.set(PRIOR_KEYS[1], p[:, 1])
-        for buffer, part in zip(self.buffers, data.unbind(0)):
-            buffer.extend(part)
+        self.replay.extend(data)
 
     def _sample(self) -> TensorDict:
         """One member-aligned batch ``[S K, M]``: each seed's ``[K, M]`` from its own buffer."""
-        batch = torch.cat([b.sample() for b in self.buffers], 0) if len(self.buffers) > 1 else self.buffers[0].sample()
+        batch = self.replay.sample()
         if self.net.prior is not None:
             for key in PRIOR_KEYS:
                 batch.set(key, own_member(batch.get(key), self.cfg.agent.num_members))

@@ -1,8 +1,8 @@
 """``scripts/bench.py train``: environment steps per second of the whole training loop with updates
 (collector, replay, one K-member update per step, target update), RPF (K=10) beside DQN (K=1) in
 the same run, and the projected wall time of the paper's 3M-step run. ``--compare-replay-read`` also
-times each agent with the replay storage read by TorchRL's own ``LazyTensorStorage.get`` (the same keys
-and values) instead of :class:`~rpf_torchrl.data.BootstrapStorage`'s gather-only read, in the same run.
+times each agent with the replay memory read by indexing the whole stored TensorDict (what TorchRL's
+``LazyTensorStorage.get`` does; the same keys and values) instead of one gather per key read, in the same run.
 
 The clock runs only after ``learning_starts`` (every step then carries an update) and excludes the
 evaluations; see ``time/steps_per_second`` in a run's ``train_log.csv`` for the same figure in training.
@@ -17,9 +17,9 @@ from typing import Sequence
 from unittest import mock
 
 import torch
-from torchrl.data import LazyTensorStorage
+from tensordict import TensorDict
 
-from rpf_torchrl.data import BootstrapStorage
+from rpf_torchrl.data import PopulationReplayBuffer
 
 from rpf_torchrl.config import compose, to_config
 from rpf_torchrl.train import Trainer
@@ -72,32 +72,29 @@ def _prefill(trainer: Trainer, n: int) -> None:
     from rpf_torchrl.train import PRIOR_KEYS, REPLAY_KEYS
 
     one = trainer.env.fake_tensordict()[:1].select(*REPLAY_KEYS)
-    for i, buffer in enumerate(trainer.buffers):
-        td = one.expand(n).clone()
-        td["observation"].uniform_(-1, 1)
-        td["next", "observation"].uniform_(-1, 1)
-        td["next", "truncated"].zero_()
-        if trainer.net.prior is not None:
-            p = trainer.net.prior_values(td["observation"][:1])  # [1, S K, A]: seed i's K members
-            K = trainer.cfg.agent.num_members
-            shape = (n, K, *p.shape[2:])
-            td.set(PRIOR_KEYS[0], torch.randn(shape))
-            td.set(PRIOR_KEYS[1], torch.randn(shape))
-        buffer.extend(td)
+    S = len(trainer.seeds)
+    td = one.expand(S, n).clone()
+    td["observation"].uniform_(-1, 1)
+    td["next", "observation"].uniform_(-1, 1)
+    td["next", "truncated"].zero_()
+    if trainer.net.prior is not None:
+        p = trainer.net.prior_values(td["observation"][0, :1])  # [1, K, A] (a row of seed 0)
+        shape = (S, n, *p.shape[1:])
+        td.set(PRIOR_KEYS[0], torch.randn(shape))
+        td.set(PRIOR_KEYS[1], torch.randn(shape))
+    trainer.replay.extend(td)
 
 
-def _torchrl_read(storage: BootstrapStorage, index):
-    # TorchRL's read of the whole nested TensorDict, then the same selection and mask decoding
-    data = LazyTensorStorage.get(storage, index).select(*storage._read_keys(), strict=False)
-    codec = storage.mask_codec
-    if codec is not None and codec.packed and codec.storage_key in data.keys():
-        data.set("bootstrap_mask", codec.decode(data.pop(codec.storage_key)))
-    return data
+def _torchrl_read(replay: PopulationReplayBuffer, slots: torch.Tensor) -> dict:
+    # TorchRL/tensordict's generic read: the whole stored TensorDict indexed with the [S K, M] slots
+    keys = replay._read_keys()
+    data = TensorDict(dict(replay._leaves), batch_size=[replay.num_seeds * replay.capacity])[slots]
+    return {key: data.get(key) for key in keys}
 
 
 def torchrl_replay_read():
-    """Context in which every BootstrapStorage is read by TorchRL's ``LazyTensorStorage.get``."""
-    return mock.patch.object(BootstrapStorage, "get", _torchrl_read)
+    """Context in which the trainer's replay memory is read by indexing the whole stored TensorDict."""
+    return mock.patch.object(PopulationReplayBuffer, "_gather", _torchrl_read)
 
 
 def main(argv=None) -> dict[str, float]:
@@ -121,7 +118,7 @@ def main(argv=None) -> dict[str, float]:
                               steps_per_collect=a.steps_per_collect, overrides=a.overrides, prefill=a.prefill)
             out[agent if read == "gather" else f"{agent}_torchrl_read"] = sps
         if a.compare_replay_read:
-            print(f"{agent:4s} BootstrapStorage gather read {out[agent]:6.0f} vs TorchRL's read "
+            print(f"{agent:4s} gather read {out[agent]:6.0f} vs whole-TensorDict read "
                   f"{out[f'{agent}_torchrl_read']:6.0f} env steps/s: {out[agent] / out[f'{agent}_torchrl_read']:.3f}x")
     for agent in ("rpf", "dqn"):
         sps = out[agent]

@@ -8,5 +8,6 @@ from rpf_torchrl.data.bootstrap import (
     BootstrapStorage,
     make_bootstrap_replay_buffer,
 )
+from rpf_torchrl.data.population import PopulationReplayBuffer
 
-__all__ = ["BITS_KEY", "MASK_KEY", "BootstrapReplayBuffer", "BootstrapSampler", "BootstrapStorage", "make_bootstrap_replay_buffer"]
+__all__ = ["BITS_KEY", "MASK_KEY", "BootstrapReplayBuffer", "BootstrapSampler", "BootstrapStorage", "make_bootstrap_replay_buffer", "PopulationReplayBuffer"]

@@ -72,6 +72,27 @@ def _check_p_add(value) -> float:
     return float(value)
 
 
+def derived_seeds(seed: int | None) -> tuple[int | None, int | None]:
+    """The seeds of a buffer's two generators (sampling, masks), both derived from the buffer's ``seed``."""
+    if seed is None:
+        return None, None
+    sample_seed, mask_seed = torch.randint(0, 2**62, (2,), generator=_new_generator(seed)).tolist()
+    return sample_seed, mask_seed
+
+
+def timeout_rows(data: TensorDictBase, truncated_key: NestedKey, terminated_key: NestedKey) -> torch.Tensor | None:
+    """``[N]`` bool of a flat batch ``[N]``: the time-limit transitions (``truncated & ~terminated``), which
+    are not stored (paper Sect. III-G); ``None`` if the batch has no ``truncated`` entry."""
+    truncated = data.get(truncated_key, None)
+    if truncated is None:
+        return None
+    drop = truncated.reshape(data.shape[0], -1).any(-1)
+    terminated = data.get(terminated_key, None)
+    if terminated is not None:
+        drop = drop & ~terminated.reshape(data.shape[0], -1).any(-1)
+    return drop
+
+
 def _new_generator(seed: int | None) -> torch.Generator:
     g = torch.Generator()
     if seed is None:
@@ -141,6 +162,15 @@ class BootstrapSampler(Sampler):
         self.last_num_rounds = 0
         self.last_used_fallback = False
 
+    @property
+    def generator(self) -> torch.Generator | None:
+        """The sampling generator (TorchRL's ``generator=`` of the buffer, which sets it on its sampler)."""
+        return getattr(self, "_rng", None)
+
+    @generator.setter
+    def generator(self, generator: torch.Generator | None) -> None:
+        self._rng = generator
+
     # ------------------------------------------------------------------ masks
     def draw_masks(self, n: int) -> torch.Tensor:
         """``[n, K]`` bool, i.i.d. Bernoulli(``p_add``), from the sampler's own mask generator."""
@@ -198,7 +228,7 @@ class BootstrapSampler(Sampler):
     def _stored_masks(self, storage: Storage) -> torch.Tensor:
         # The storage's full-capacity mask tensor (a view, no copy); only candidates' entries are read.
         key = self.storage_key
-        if not isinstance(storage, BootstrapStorage):
+        if not callable(getattr(storage, "leaf", None)):
             raise TypeError(f"BootstrapSampler needs a BootstrapStorage, got {type(storage).__name__}")
         stored = storage.leaf(key)
         if stored is None:
@@ -372,6 +402,11 @@ class BootstrapStorage(LazyTensorStorage):
         data = self._storage  # LazyTensorStorage's TensorDict (None until the first write)
         return None if data is None else data.get(key, None)
 
+    def stored_keys(self) -> list:
+        """Every stored leaf's key (the writer's ``index`` included); empty before the first write."""
+        data = self._storage
+        return [] if data is None else list(data.keys(include_nested=True, leaves_only=True))
+
     def _read_keys(self) -> list:
         codec = self.mask_codec
         keys = self.keys
@@ -459,11 +494,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         for forbidden in ("storage", "sampler", "generator", "writer", "prefetch"):
             if forbidden in kwargs:
                 raise TypeError(f"BootstrapReplayBuffer builds its own {forbidden}; do not pass {forbidden}=")
-        if seed is None:
-            sample_seed = mask_seed = None
-        else:
-            seeds = torch.randint(0, 2**62, (2,), generator=_new_generator(seed)).tolist()
-            sample_seed, mask_seed = seeds
+        sample_seed, mask_seed = derived_seeds(seed)
         self.seed = seed
         self.capacity = capacity
         self.num_members = num_members
@@ -502,14 +533,8 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
 
     def _drop_timeouts(self, data: TensorDictBase) -> TensorDictBase:
         """Remove ``truncated & ~terminated`` rows, vectorised (one boolean index over the batch)."""
-        truncated = data.get(self.truncated_key, None)
-        if truncated is None:
-            return data
-        drop = truncated.reshape(data.shape[0], -1).any(-1)
-        terminated = data.get(self.terminated_key, None)
-        if terminated is not None:
-            drop = drop & ~terminated.reshape(data.shape[0], -1).any(-1)
-        if bool(drop.any()):
+        drop = timeout_rows(data, self.truncated_key, self.terminated_key)
+        if drop is not None and bool(drop.any()):
             return data[~drop]
         return data
 
