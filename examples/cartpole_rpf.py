@@ -40,6 +40,7 @@ def main(argv=None):
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--huber-delta", type=float, default=10.0)
     p.add_argument("--target-interval", type=int, default=500)
+    p.add_argument("--prior-scale", type=float, default=3.0)
     p.add_argument("--eval-every", type=int, default=2_500)
     p.add_argument("--shift-length", type=float, default=2.0)
     p.add_argument("--out", default=None)
@@ -50,7 +51,7 @@ def main(argv=None):
     env.append_transform(SampleEnsembleMember(num_members=a.members, seed=a.seed + 1))
     env.set_seed(a.seed)
     obs_dim, n_actions = env.observation_spec["observation"].shape[-1], env.action_spec.space.n
-    net = EnsembleQNetwork(num_members=a.members, prior_scale=3.0, n_actions=n_actions, obs_dim=obs_dim,
+    net = EnsembleQNetwork(num_members=a.members, prior_scale=a.prior_scale, n_actions=n_actions, obs_dim=obs_dim,
                            num_cells=[64, 64], dueling=False)
     actor = make_thompson_actor(net, action_mask_key=None, action_spec=env.action_spec)
     greedy = make_gated_actor(net, cv_safe=math.inf, fallback_action=0, action_mask_key=None,

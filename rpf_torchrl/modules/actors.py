@@ -482,6 +482,8 @@ def make_dqn_actor(
     action_mask_key="action_mask",
     action_key="action",
     seeds: list[int] | None = None,
+    action_spec=None,
+    fallback_action: int = FALLBACK_ACTION,
 ) -> EnsembleActor:
     """DQN-baseline training actor: mean-greedy (``cv_safe=inf``) then TorchRL's ε-greedy.
 
@@ -494,7 +496,10 @@ def make_dqn_actor(
     ``seeds`` (one per row group of a population, see :class:`GroupedRNG`), a private stream per group;
     the :class:`~torchrl.modules.EGreedyModule` is then ``actor[-1].module``. Under
     ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the ε step is skipped (greedy test policy).
-    ε is a buffer, so it is in ``actor.state_dict()``.
+    ε is a buffer, so it is in ``actor.state_dict()``. Another env: pass its ``action_spec``
+    (``Categorical`` or ``OneHot``: with ``OneHot`` greedy and random actions are one-hot) and its
+    ``fallback_action`` (checked against the spec; taken only in a row with no available action), and
+    ``action_mask_key=None`` if it has no mask (every action available).
 
     Reads ``observation``, ``action_mask``; writes ``action_value``, ``action``, ``cv``,
     ``fallback_used``, ``action_cv``.
@@ -512,9 +517,12 @@ def make_dqn_actor(
         action_value_key=action_value_key,
         action_mask_key=action_mask_key,
         action_key=action_key,
+        action_spec=action_spec,
+        fallback_action=fallback_action,
     )
+    one_hot = isinstance(action_spec, OneHot)
     egreedy = LearnedActionEGreedyModule(
-        spec=Categorical(net.n_actions, dtype=torch.int64),
+        spec=OneHot(net.n_actions, dtype=action_spec.dtype) if one_hot else Categorical(net.n_actions, dtype=torch.int64),
         eps_init=float(eps_init),
         eps_end=float(eps_end),
         annealing_num_steps=annealing_num_steps,

@@ -407,6 +407,33 @@ def test_action_specs_one_hot_and_an_explicit_fallback():
         make_thompson_actor(net, action_spec="categorical")
 
 
+def test_dqn_actor_on_a_generic_env_one_hot_and_categorical():
+    from tensordict import TensorDict
+    from torchrl.data import Categorical, OneHot
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from rpf_torchrl.modules import EnsembleQNetwork, make_dqn_actor
+
+    net = EnsembleQNetwork(num_members=1, prior_scale=0.0, n_actions=2, obs_dim=4, num_cells=[8])
+    td = TensorDict(observation=torch.randn(400, 4), batch_size=[400])
+    with pytest.raises(ValueError, match="fallback_action=6 is not an action of the action spec"):
+        make_dqn_actor(net, action_mask_key=None, action_spec=Categorical(2))
+    torch.manual_seed(0)
+    for spec in (OneHot(2), Categorical(2)):
+        actor = make_dqn_actor(net, action_mask_key=None, action_spec=spec, fallback_action=0, eps_init=1.0)
+        with set_exploration_type(ExplorationType.RANDOM):  # eps = 1: every action random
+            action = actor(td.clone())["action"]
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            greedy = actor(td.clone())["action"]
+        if isinstance(spec, OneHot):
+            assert action.shape == (400, 2) and bool((action.sum(-1) == 1).all())
+            assert greedy.shape == (400, 2) and bool((greedy.sum(-1) == 1).all())
+            action = action.long().argmax(-1)
+        # random actions cover both actions (not always action 0, as an integer action read one-hot would)
+        assert set(action.tolist()) == {0, 1}
+        assert (action == 1).float().mean().item() == pytest.approx(0.5, abs=0.1)
+
+
 def test_actor_set_keys_updates_in_keys_and_refuses_unknown_names():
     from tensordict import TensorDict
 
