@@ -348,7 +348,7 @@ class Trainer:
         if member is not None:
             state["member_rng"] = member.get_extra_state()["generator_state"][i]
         if self.egreedy is not None:
-            state["explore"] = {"eps": self.egreedy.eps.clone(), "rng_state": self._grouped_rng()._states[i].clone()}
+            state["explore"] = {"eps": self.egreedy.eps.clone(), "rng_state": self._grouped_rng().get_extra_state()["rng_states"][i]}
         return state
 
     def _load_seed_states(self, states: list[dict[str, Any]]) -> None:
