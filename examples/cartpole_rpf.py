@@ -4,8 +4,9 @@ with the library's network, member sampler, bootstrap replay, loss and actors; n
     python examples/cartpole_rpf.py --seed 0 --steps 50000 [--out curve.csv]
 
 Prints (and writes with --out) the greedy return on 5 test episodes every --eval-every steps, then the
-confidence criterion's c_v (of the greedy action, over 5 episodes) on CartPole and on a shifted one (a pole
---shift-length times as long): an ensemble that knows what it does not know is less certain there.
+confidence criterion's c_v (of the greedy action, over 5 episodes) on CartPole and on shifted ones (pole
+length, cart mass): an ensemble that knows what it does not know is less certain where it has not been.
+Curves and the settings tried: outputs/cartpole/README.md.
 """
 
 import argparse
@@ -24,10 +25,15 @@ from rpf_torchrl.modules import EnsembleQNetwork, make_gated_actor, make_thompso
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
 
 
-def cartpole(length_factor: float = 1.0) -> GymWrapper:
+#: shifted CartPoles for the confidence criterion (pole length / cart mass factors)
+SHIFTS = {"CartPole": {}, "pole x2": dict(length=2.0), "pole x0.5": dict(length=0.5), "cart mass x5": dict(masscart=5.0)}
+
+
+def cartpole(length: float = 1.0, masscart: float = 1.0) -> GymWrapper:
     env = gym.make("CartPole-v1")
-    u = env.unwrapped  # a longer pole: gymnasium's CartPole has no option for it
-    u.length, u.polemass_length = u.length * length_factor, u.polemass_length * length_factor
+    u = env.unwrapped  # gymnasium's CartPole has no options for these
+    u.length, u.masscart = u.length * length, u.masscart * masscart
+    u.polemass_length, u.total_mass = u.masspole * u.length, u.masspole + u.masscart
     return GymWrapper(env, categorical_action_encoding=True)
 
 
@@ -39,10 +45,9 @@ def main(argv=None):
     p.add_argument("--learning-starts", type=int, default=1_000)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--huber-delta", type=float, default=10.0)
-    p.add_argument("--target-interval", type=int, default=500)
+    p.add_argument("--target-interval", type=int, default=250)
     p.add_argument("--prior-scale", type=float, default=3.0)
     p.add_argument("--eval-every", type=int, default=2_500)
-    p.add_argument("--shift-length", type=float, default=2.0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     torch.manual_seed(a.seed)
@@ -63,7 +68,7 @@ def main(argv=None):
     collector = Collector(env, actor, frames_per_batch=1, total_frames=a.steps,
                           exploration_type=ExplorationType.RANDOM, track_traj_ids=False,
                           auto_register_policy_transforms=False)
-    test_env, shifted = cartpole(), cartpole(a.shift_length)
+    test_env = cartpole()
     rows = []
     for step, data in enumerate(collector, start=1):
         buffer.extend(data)  # Algorithm 1: one environment step, then one update of every member
@@ -79,9 +84,11 @@ def main(argv=None):
             print(rows[-1], flush=True)
     collector.shutdown()
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for name, e in (("cartpole", test_env), (f"pole x{a.shift_length:g}", shifted)):
+        for name, shift in SHIFTS.items():  # c_v of the greedy action, 5 episodes
+            e = cartpole(**shift)
+            e.set_seed(20_000)
             cv = torch.cat([e.rollout(500, greedy)["action_cv"] for _ in range(5)])
-            print(f"c_v of the greedy action on {name}: mean {cv.mean():.3f}, p90 {cv.quantile(0.9):.3f}")
+            print(f"c_v on {name}: mean {cv.mean():.3f}, p90 {cv.quantile(0.9):.3f}, {cv.numel() / 5:.0f} steps/episode")
     if a.out:
         with open(a.out, "w", newline="") as f:
             writer = csv.DictWriter(f, ["step", "greedy_return"])
