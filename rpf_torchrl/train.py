@@ -300,6 +300,11 @@ class Trainer:
         # The state the next step starts from ([S n]): TorchRL's Collector keeps it privately, with no public
         # way to save or restore it, so the trainer steps the env itself (see _collect) and checkpoints it.
         self.carrier = self.env.reset()
+        # TorchRL's Collector, which earlier versions stepped with, runs the policy once at construction to
+        # find its output keys; so does the trainer, so that every earlier run's numbers stay the same (the
+        # DQN's ε-greedy draws from its exploration stream there)
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+            self.actor(self.carrier.copy())
         self.test_set = TestSet(cfg.env, cfg.evaluation)
         self.steps = 0  # environment steps of each seed
         self.updates = 0  # updates of each seed's members
