@@ -6,7 +6,7 @@ keeps the S memories in one TensorDict ``[S * capacity]`` (seed ``i``'s slots ``
 capacity)``, with its own cursor, length, sampling generator and bootstrap-mask generator), so that
 storing a step of every agent is one write per key and a sample of every agent's ``[K, M]`` batch one
 gather per key, instead of S of each through TorchRL's generic writer and sampler: the fixed cost per call
-is what a population step is made of (README, "Speed"). Seed ``i``'s memory is bit for bit the single
+is what a population step is made of (README, "Benchmarks"). Seed ``i``'s memory is bit for bit the single
 buffer's: the same transitions dropped (time-outs), the same masks, slots and samples (a test compares
 them), and :meth:`dumps` / :meth:`loads` read and write a seed's memory in the single buffer's folder
 format, so a seed trained in a population and resumed alone (or the reverse) continues exactly.
