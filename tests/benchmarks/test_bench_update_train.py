@@ -23,3 +23,29 @@ def test_sweep_benchmark_smoke(capsys):
     assert set(out["rpf"]) == {"population", "separate", "eval_s"} and out["rpf"]["population"] > 0
     text = capsys.readouterr().out
     assert "population / separate" in text and "projected paper sweep" in text
+
+
+def test_train_benchmark_compares_the_same_replay_reads(capsys):
+    # the whole-TensorDict read the benchmark compares against returns exactly the gather read's batch
+    import torch
+    from tensordict import TensorDict
+
+    from rpf_torchrl.data import PopulationReplayBuffer
+
+    def make():
+        rb = PopulationReplayBuffer(seeds=[0, 1], capacity=50, num_members=3, batch_size=4,
+                                    sample_keys=["observation", ("next", "reward"), "bootstrap_mask"])
+        g = torch.Generator().manual_seed(0)
+        rb.extend(TensorDict({"observation": torch.randn(2, 30, 5, generator=g),
+                              ("next", "reward"): torch.randn(2, 30, 1, generator=g)}, [2, 30]))
+        return rb
+
+    a, b = make(), make()
+    with bench_train.torchrl_replay_read():
+        x = b.sample()
+    y = a.sample()
+    assert x.batch_size == y.batch_size == torch.Size([6, 4])
+    assert all(torch.equal(x[k], y[k]) for k in y.keys(True, True))
+    out = bench_train.main(["--steps", "100", "--warmup", "100", "--compare-replay-read", "--prefill", "1000"])
+    assert {"rpf", "rpf_torchrl_read", "dqn", "dqn_torchrl_read"} == set(out)
+    assert "whole-TensorDict read" in capsys.readouterr().out
