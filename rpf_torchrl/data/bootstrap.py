@@ -409,25 +409,15 @@ class BootstrapStorage(LazyTensorStorage):
 
     def _read_keys(self) -> list:
         codec = self.mask_codec
-        keys = self.keys
-        if keys is None:
-            keys = [] if self._storage is None else list(self._storage.keys(include_nested=True, leaves_only=True))
-            keys = [k for k in keys if k != "index"]
-        elif codec is not None:
-            keys = [codec.storage_key if k == MASK_KEY else k for k in keys]
-        return list(dict.fromkeys(keys))
+        stored = self.stored_keys() if self.keys is None else ()  # only needed without a selection (hot path)
+        return read_keys(self.keys, stored, None if codec is None else codec.storage_key)
 
     def get(self, index):
         codec = self.mask_codec
         if not isinstance(index, torch.Tensor) or index.dtype == torch.bool or self._storage is None:
             data = super().get(index).select(*self._read_keys(), strict=False)
         else:
-            flat, views, out = index.reshape(-1), {}, {}
-            for key in self._read_keys():
-                value = self.leaf(key)
-                if value is not None:
-                    out[key] = _gather_rows(value, index, flat, views)
-            data = TensorDict(out, batch_size=index.shape)
+            data = TensorDict(gather_keys(self.leaf, self._read_keys(), index), batch_size=index.shape)
         if codec is not None and codec.packed and codec.storage_key in data.keys():
             data.set(MASK_KEY, codec.decode(data.pop(codec.storage_key)))
         return data
@@ -613,6 +603,28 @@ def check_memmap_sizes(folder) -> None:
             if size != expected:
                 raise ValueError(f"{file} has {'no file' if size is None else f'{size} bytes'}; "
                                  f"its shape {entry['shape']} ({entry['dtype']}) needs {expected} bytes")
+
+
+def read_keys(selected: Sequence | None, stored: Sequence, storage_key: NestedKey | None) -> list:
+    """The stored keys a read returns: ``selected`` with ``bootstrap_mask`` read as its stored form
+    ``storage_key`` (``None``: as is), or, with ``selected=None``, every ``stored`` key but the writer's
+    ``index``."""
+    if selected is None:
+        return [k for k in stored if k != "index"]
+    if storage_key is None:
+        return list(dict.fromkeys(selected))
+    return list(dict.fromkeys(storage_key if k == MASK_KEY else k for k in selected))
+
+
+def gather_keys(leaf, keys: Sequence, index: torch.Tensor) -> dict:
+    """``{key: leaf(key)[index]}`` for the ``keys`` stored (``leaf(key)`` not ``None``), one op per key
+    (see :func:`_gather_rows`); ``index`` any shape ``[*I]``."""
+    flat, views, out = index.reshape(-1), {}, {}
+    for key in keys:
+        value = leaf(key)
+        if value is not None:
+            out[key] = _gather_rows(value, index, flat, views)
+    return out
 
 
 def _take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

@@ -33,9 +33,10 @@ from rpf_torchrl.data.bootstrap import (
     BootstrapReplayBuffer,
     BootstrapSampler,
     _check_int,
-    _gather_rows,
     _new_generator,
     derived_seeds,
+    gather_keys,
+    read_keys,
     timeout_rows,
 )
 
@@ -178,11 +179,7 @@ class PopulationReplayBuffer:
 
     # ------------------------------------------------------------------ sampling
     def _read_keys(self) -> list:
-        keys = self.sample_keys
-        if keys is None:
-            return [k for k in self._leaves if k != "index"]
-        storage_key = self.samplers[0].storage_key
-        return list(dict.fromkeys(storage_key if k == MASK_KEY else k for k in keys))
+        return read_keys(self.sample_keys, list(self._leaves), self.samplers[0].storage_key)
 
     def sample(self) -> TensorDictBase:
         """Every seed's member-aligned batch, ``[S K, M]`` (seed ``i``'s rows ``[i K, (i+1) K)``), each drawn
@@ -199,12 +196,7 @@ class PopulationReplayBuffer:
 
     def _gather(self, slots: torch.Tensor) -> dict:
         # {key: leaf[slots]} for the keys read, one op per leaf (the op of least fixed cost for its shape)
-        flat, views, out = slots.reshape(-1), {}, {}
-        for key in self._read_keys():
-            value = self._leaves.get(key)
-            if value is not None:
-                out[key] = _gather_rows(value, slots, flat, views)
-        return out
+        return gather_keys(self._leaves.get, self._read_keys(), slots)
 
     # ------------------------------------------------------------------ seed i as a single buffer
     def single(self, i: int) -> BootstrapReplayBuffer:

@@ -37,7 +37,8 @@ class SampleEnsembleMember(Transform):
     transform with its ``seed`` argument or :meth:`set_seed`. The generator state is saved in
     ``state_dict()`` (as extra state) and restored by ``load_state_dict()``, so a resumed run draws the
     same sequence of ν. Each reset draws one value per batch row (also for rows not reset), so the
-    sequence does not depend on which rows are reset; with row groups, per group that has a row reset.
+    sequence does not depend on which rows are reset; with row groups, per group that has a row reset; a
+    reset of no row draws nothing.
 
     Args (keyword-only):
         num_members: K (>= 1).
