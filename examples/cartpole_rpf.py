@@ -57,7 +57,7 @@ def main(argv=None):
     env.set_seed(a.seed)
     obs_dim, n_actions = env.observation_spec["observation"].shape[-1], env.action_spec.space.n
     net = EnsembleQNetwork(num_members=a.members, prior_scale=a.prior_scale, n_actions=n_actions, obs_dim=obs_dim,
-                           num_cells=[64, 64], dueling=False)
+                           num_cells=[64, 64], dueling=False, init="torch")  # the init its benchmark used
     actor = make_thompson_actor(net, action_mask_key=None, action_spec=env.action_spec)
     greedy = make_gated_actor(net, cv_safe=math.inf, fallback_action=0, action_mask_key=None,
                               action_spec=env.action_spec)

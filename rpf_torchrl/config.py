@@ -46,7 +46,7 @@ class NetworkConfig:
     ego_hidden: int = 16
     joint_hidden: int = 64
     dueling: bool = True
-    init: str = "torch"
+    init: str = "xavier_normal"
 
     def __post_init__(self) -> None:
         _check(self.init in INITS, "agent.network.init", self.init, f"{INITS}")

@@ -23,4 +23,4 @@ network:
   ego_hidden: 16           # ego dense layer
   joint_hidden: 64         # joint dense layer
   dueling: true            # dueling V + A head
-  init: torch              # weight init: torch (nn.Linear's) or xavier_normal (the authors' code)
+  init: xavier_normal      # weight init: xavier_normal (the authors' code; Glorot-normal, zero biases) or torch (nn.Linear's)

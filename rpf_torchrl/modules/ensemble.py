@@ -326,8 +326,9 @@ class EnsembleQNetwork(nn.Module):
         ego_hidden: width of the ego dense layer (16).
         joint_hidden: width of the joint dense layer (64).
         dueling: dueling head ``V + (A − mean_a A)`` (True).
-        init: ``"torch"`` (``nn.Linear``'s default) or ``"xavier_normal"`` (Glorot-normal weights, zero
-            biases, as the authors' code), for ``f`` and the prior alike (see :class:`EnsembleLinear`).
+        init: ``"xavier_normal"`` (Glorot-normal weights, zero biases, as the authors' code; the default,
+            chosen by the comparison in ``outputs/init_comparison/``) or ``"torch"`` (``nn.Linear``'s
+            default), for ``f`` and the prior alike (see :class:`EnsembleLinear`).
         num_cells, obs_dim: a plain ensemble MLP instead of the slot network — ``obs_dim`` inputs, hidden
             widths ``num_cells`` (TorchRL's ``MLP`` convention), ReLU, the same head; for any TorchRL task
             (e.g. ``obs_dim=4, n_actions=2, num_cells=[64, 64]`` for CartPole). The prior has the same
@@ -369,7 +370,7 @@ class EnsembleQNetwork(nn.Module):
         ego_hidden: int = 16,
         joint_hidden: int = 64,
         dueling: bool = True,
-        init: str = "torch",
+        init: str = "xavier_normal",
         population_size: int = 1,
         num_cells: Sequence[int] | None = None,
         obs_dim: int | None = None,

@@ -6,6 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from rpf_torchrl.config import NetworkConfig
 from rpf_torchrl.modules import EnsembleLinear, EnsembleQNetwork, make_ensemble_value_module
 
 OBS = 27
@@ -70,6 +71,22 @@ def test_members_differ_and_init_like_linear():
     x = torch.randn(5, 3, 80)
     ref = torch.stack([x[k] @ layer.weight[k] + layer.bias[k] for k in range(5)])
     torch.testing.assert_close(layer(x), ref)
+
+
+def test_xavier_normal_init_is_the_default_glorot_weights_zero_biases():
+    torch.manual_seed(2)
+    layer = EnsembleLinear(20, 80, 64, init="xavier_normal")
+    assert torch.equal(layer.bias, torch.zeros_like(layer.bias))
+    std = (2 / (80 + 64)) ** 0.5
+    assert abs(layer.weight.std().item() - std) < 0.02 * std  # 102 400 normal draws
+    assert layer.weight.abs().max() > 3 * std  # normal, not uniform over ±1/√in
+    # the network's and the config's default is the authors' init (issue 10; outputs/init_comparison/),
+    # for f and the prior alike
+    net = EnsembleQNetwork(num_members=3, prior_scale=3.0)
+    assert net.init == "xavier_normal" and NetworkConfig().init == "xavier_normal"
+    biases = [m.bias for m in net.modules() if isinstance(m, EnsembleLinear)]
+    assert len(biases) == 10 and all(torch.equal(b, torch.zeros_like(b)) for b in biases)
+    assert not torch.equal(EnsembleQNetwork(num_members=3, init="torch").f.head.bias, torch.zeros(3, 1, 7))
 
 
 def test_prior_frozen_buffers_not_parameters_and_unchanged_by_training(net):
