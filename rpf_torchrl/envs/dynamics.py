@@ -226,6 +226,28 @@ def action_params(
     return thr, alt_c, cpen, sp0, lo, hi, jl, lead, violation
 
 
+def power(x: Tensor, exponent: float) -> Tensor:
+    """``x ** exponent`` computed alike for every element whatever the batch size: an integral exponent
+    (1…16, the IDM's δ = 4) by repeated squaring, multiplications only. ``torch.pow`` runs a vectorised
+    kernel on tensors of 32 elements or more and a scalar one on smaller tensors (and on the tail), and
+    the two differ in the last bit for some inputs, so a row's trajectory would depend on how many rows
+    are stepped with it (a population's seed would not be its single run bit for bit). Other exponents
+    fall back to ``torch.pow``."""
+    n = int(exponent)
+    if float(n) != exponent or n < 1 or n > 16:
+        return x.pow(exponent)
+    result = x
+    n -= 1
+    base = x
+    while n > 0:  # result = x * x^(n-1), the remaining power by squaring
+        if n % 2 == 1:
+            result = result * base
+        n = n // 2
+        if n > 0:
+            base = base * base
+    return result
+
+
 def idm_acceleration(
     p: Tensor,
     v: Tensor,
@@ -262,7 +284,7 @@ def idm_acceleration(
     gap = torch.where(to_obstacle, gs, gd)
     dv = torch.where(to_obstacle, v, v - lv)
     ss = (v * torch.add(col_t, dv, alpha=k_s)).clamp_min(0.0) + s0s
-    return (amax - (v * inv_v0).pow(delta)) - (ss / gap).square()
+    return (amax - power(v * inv_v0, delta)) - (ss / gap).square()
 
 
 def events(

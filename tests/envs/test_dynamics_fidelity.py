@@ -135,3 +135,16 @@ def test_give_way_past_the_stop_point(set_state, action, rule):
 def test_give_way_past_stop_is_validated():
     with pytest.raises(ValueError, match="give_way_past_stop"):
         IntersectionEnv(give_way_past_stop="stop")
+
+
+@pytest.mark.parametrize("exponent", [1.0, 2.0, 4.0, 7.0, 16.0, 2.5, 17.0])
+def test_power_is_accurate_and_batch_invariant(exponent):
+    from rpf_torchrl.envs.dynamics import power
+
+    x = 0.5 + torch.rand(1000, generator=torch.Generator().manual_seed(0))  # no float32 underflow at x^17
+    ref = x.double().pow(exponent)
+    assert ((power(x, exponent).double() - ref).abs() <= 1e-6 * ref).all()  # a few float32 roundings
+    if exponent.is_integer() and exponent <= 16:  # every element alike, alone or in any batch
+        alone = torch.cat([power(x[i:i + 1], exponent) for i in range(64)])
+        assert all(torch.equal(power(x[:b], exponent), alone[:b]) for b in (1, 7, 32, 40, 64))
+    assert torch.equal(torch.jit.script(power)(x, exponent), power(x, exponent))

@@ -76,6 +76,33 @@ def test_same_seed_same_rollout(random_legal):
     assert not torch.equal(o1, o3)
 
 
+@pytest.mark.parametrize("backend", ["jit", "eager"])
+@pytest.mark.parametrize("rows, groups", [(4, 2), (2, 5), (1, 16)])
+def test_a_row_group_steps_bitwise_alike_whatever_the_batch(backend, rows, groups):
+    """A seed's rows inside a population's env batch (one generator per row group) follow exactly the
+    trajectory they follow alone: no kernel may round differently with the batch size (torch.pow's
+    vectorised and scalar kernels did, in the IDM: these cases diverged after 2, 14 and 63 decisions)."""
+
+    def rollout(n_groups, actions):
+        env = IntersectionEnv(dict(backend=backend), batch_size=[rows * n_groups], seed=list(range(n_groups)))
+        g = torch.Generator().manual_seed(3)
+        td, obs = env.reset(), []
+        for t in range(80):
+            action = torch.multinomial(td["action_mask"].float(), 1, generator=g).squeeze(-1)
+            if t < len(actions):  # group 0 replays its actions alone; the others act at random
+                action[:rows] = actions[t]
+            else:
+                actions.append(action[:rows].clone())
+            td["action"] = action
+            out, td = env.step_and_maybe_reset(td)
+            obs.append(out["next", "observation"][:rows])
+        return torch.stack(obs)
+
+    actions = []
+    alone = rollout(1, actions)
+    assert torch.equal(rollout(groups, actions), alone)
+
+
 def test_partial_reset_leaves_other_rows_untouched():
     env = IntersectionEnv(batch_size=[6], seed=0)
     td = env.reset()
