@@ -70,6 +70,21 @@ def test_a_seed_of_a_population_resumes_alone(tmp_path):
     assert _bytes(tmp_path / "pop" / "dqn_seed2" / "metrics.csv") == _bytes(tmp_path / "alone" / "metrics.csv")
 
 
+def test_a_killed_population_resumes_regrouped(tmp_path):
+    # a population can be split (or merged) at a checkpoint, e.g. onto two cores: seeds [0,1,2] killed at
+    # 400 steps and finished as the populations [2,0] and [1] end bit for bit as the uninterrupted run
+    base = TINY + ["agent=rpf"]
+    train(compose(base + ["training.seeds=[0,1,2]"]), run_dir=tmp_path / "full")
+    train(compose(base + ["training.seeds=[0,1,2]", "training.stop_after_steps=400"]), run_dir=tmp_path / "split")
+    train(compose(base + ["training.seeds=[2,0]"]), run_dir=tmp_path / "split")
+    train(compose(base + ["training.seeds=[1]"]), run_dir=tmp_path / "split")
+    for seed in (0, 1, 2):
+        name = f"rpf_seed{seed}"
+        assert _bytes(tmp_path / "full" / name / "metrics.csv") == _bytes(tmp_path / "split" / name / "metrics.csv")
+        a, b = _net(tmp_path / "full" / name), _net(tmp_path / "split" / name)
+        assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_population_refuses_a_partial_set_of_checkpoints(tmp_path):
     base = TINY + ["training.seeds=[0,1]", "training.stop_after_steps=200"]
     train(compose(base), run_dir=tmp_path)
