@@ -236,6 +236,22 @@ def check_finite_network(net: torch.nn.Module, *, step: int) -> None:
                                      "training diverged, lower agent.lr or check the config")
 
 
+def flush_denormal_enabled() -> bool:
+    """Whether subnormal floats are flushed to zero in this process (``torch.set_flush_denormal``, which
+    has no getter: a subnormal times one is zero when flushing is on).
+
+    :meth:`Trainer.run` turns flushing on while it trains and restores the setting after. Adam's moment
+    estimates of weights that rarely get a gradient (units that are inactive on most states) decay by
+    β1 = 0.9 per update through the subnormal range, where x86 arithmetic is many times slower: at the
+    paper's scale the Adam step of an RPF population of 5 took 5.0 ms with them and 1.5 ms flushed. Their
+    size is at most 1.2e-38, so an update they take part in is far below the last bit of any weight:
+    resumed from the paper sweep's 100k-step checkpoint for 15k steps, the networks, targets, replay
+    memory and metrics of all five seeds were bit for bit those without flushing; only subnormal entries
+    of Adam's moments differed (0 instead of at most 1.2e-38).
+    """
+    return bool(torch.tensor(1e-40, dtype=torch.float32).mul(1.0).item() == 0.0)
+
+
 def save_agent(path: Path, net: EnsembleQNetwork, cfg: Config, step: int) -> None:
     """Write the networks only (and the config that built them), atomically."""
     tmp = path.with_suffix(".tmp")
@@ -579,9 +595,12 @@ class Trainer:
         """Train to ``training.total_steps``; returns the last evaluation's metrics (a list, one per seed,
         for a population)."""
         tcfg, ecfg = self.cfg.training, self.cfg.evaluation
+        flushing = flush_denormal_enabled()
+        torch.set_flush_denormal(True)  # see flush_denormal_enabled: faster, and the same parameters
         try:
             return self._run(tcfg, ecfg)
         finally:
+            torch.set_flush_denormal(flushing)
             self._release_locks()
 
     def _run(self, tcfg, ecfg) -> list[dict[str, Any]] | dict[str, Any]:
@@ -650,6 +669,7 @@ __all__ = [
     "REPLAY_KEYS",
     "SEED_OFFSETS",
     "Trainer",
+    "flush_denormal_enabled",
     "make_actor",
     "make_env",
     "make_learner",

@@ -10,7 +10,7 @@ import torch
 
 from rpf_torchrl.checkpoint import ResumeError, RunFolderBusy
 from rpf_torchrl.config import compose, to_config
-from rpf_torchrl.train import Trainer, train
+from rpf_torchrl.train import Trainer, flush_denormal_enabled, train
 
 TINY = [
     "training=debug",
@@ -63,6 +63,29 @@ def test_training_changes_the_networks_but_never_the_priors(tmp_path):
     assert buffers, "the RPF network must hold its priors as buffers"
     assert all(torch.equal(before[k], after[k]) for k in buffers)
     assert any(not torch.equal(before[k], after[k]) for k in params)
+
+
+@pytest.mark.parametrize("before", [False, True])
+def test_training_flushes_subnormals_and_restores_the_setting(before, tmp_path):
+    assert torch.set_flush_denormal(True), "this CPU cannot flush subnormals"
+    assert flush_denormal_enabled() and torch.tensor(1e-40).mul(1.0).item() == 0.0
+    torch.set_flush_denormal(before)
+    assert flush_denormal_enabled() is before
+    trainer = Trainer(to_config(compose(TINY)), tmp_path)
+    seen = []
+    update = trainer._update
+
+    def recording_update(n):
+        seen.append(flush_denormal_enabled())
+        return update(n)
+
+    trainer._update = recording_update
+    try:
+        trainer.run()
+        assert seen and all(seen)  # every update ran with subnormals flushed
+        assert flush_denormal_enabled() is before  # and the caller's setting is back
+    finally:
+        torch.set_flush_denormal(False)
 
 
 def test_same_seed_same_metrics_other_seed_other_metrics(tmp_path):
