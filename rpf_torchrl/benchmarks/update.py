@@ -13,6 +13,10 @@ target-updater step):
 * ``DQN``         for information, the DQN baseline's update (K=1, no prior, p_add=1);
 * ``sample``      sampling alone, [K, M] from a full buffer of ``--capacity`` transitions (peer:
                   ``batched K``; target: < 10 % of it).
+* ``Adam, subnormal moments``  one Adam step of the K-member network whose first moments are 30 %
+                  subnormal (what weights that rarely get a gradient reach in training, their moments
+                  decaying by β1 per update), with subnormals flushed (``torch.set_flush_denormal``, what
+                  the trainer does) and not (peer; information).
 
 All buffers are full, hold ``--capacity`` synthetic transitions with the env's keys, and return only the
 keys the loss reads (``sample_keys=loss.in_keys``).
@@ -115,6 +119,35 @@ class _Agent:
         update_step(batch, self.loss, self.optim, self.updater)
 
 
+class _SubnormalAdam:
+    """An Adam step of a K-member network whose first moments are ``share`` subnormal, their gradients
+    zero (weights that rarely get a gradient), optionally with subnormals flushed during the step."""
+
+    def __init__(self, num_members: int, *, flush: bool, share: float = 0.3, seed: int = 0) -> None:
+        g = torch.Generator().manual_seed(seed)
+        net = EnsembleQNetwork(num_members=num_members)
+        self.params = [p for p in net.parameters() if p.requires_grad]
+        self.optim = torch.optim.Adam(self.params, lr=5e-4)
+        self.rare = []
+        for p in self.params:
+            rare = torch.rand(p.shape, generator=g) < share
+            p.grad = torch.randn(p.shape, generator=g).masked_fill_(rare, 0.0)
+            self.rare.append(rare)
+        self.optim.step()  # creates the moments
+        self.flush, self.steps = flush, 0
+
+    def step(self) -> None:
+        if self.steps % 100 == 0:  # 1.1e-38 * 0.9^n stays subnormal (> 1.4e-45) for 150 steps
+            for p, rare in zip(self.params, self.rare):
+                self.optim.state[p]["exp_avg"].masked_fill_(rare, 1.1e-38)
+        self.steps += 1
+        torch.set_flush_denormal(self.flush)
+        try:
+            self.optim.step()
+        finally:
+            torch.set_flush_denormal(False)
+
+
 def _time(fn: Callable[[], object]) -> float:
     t0 = time.perf_counter()
     fn()
@@ -171,6 +204,8 @@ def run(
         "single K=1": single.update,
         f"sample [{K},{M}] from {len(big):,}": big.sample,
         "DQN baseline (K=1, β=0)": dqn.update,
+        f"Adam K={K}, 30% subnormal moments": _SubnormalAdam(K, flush=False, seed=seed).step,
+        f"Adam K={K}, the same, flushed": _SubnormalAdam(K, flush=True, seed=seed).step,
     }
     for fn in figures.values():
         for _ in range(warmup):
@@ -182,7 +217,7 @@ def run(
     stats = {name: {"median_s": statistics.median(v), "min_s": min(v)} for name, v in times.items()}
 
     names = list(figures)
-    b, ag, lp, s1, smp, dqn_s = (stats[n]["median_s"] for n in names)
+    b, ag, lp, s1, smp, dqn_s, sub, flushed = (stats[n]["median_s"] for n in names)
 
     def verdict(target: str, ok: bool) -> str:
         return f"target {target}: " + ("ok" if ok else "MISSED")
@@ -194,6 +229,8 @@ def run(
         (names[3], stats[names[3]], f"batched costs {b / s1:.2f}× it", verdict("≤ 2×", b / s1 <= 2)),
         (names[4], stats[names[4]], f"{100 * smp / b:.1f}% of a batched update", verdict("< 10%", smp / b < 0.10)),
         (names[5], stats[names[5]], f"batched costs {b / dqn_s:.2f}× it", "(information)"),
+        (names[6], stats[names[6]], "", ""),
+        (names[7], stats[names[7]], f"flushing is {sub / flushed:.1f}× faster", "(information; the trainer flushes)"),
     ]
     print(
         f"update benchmark: K={K}, M={M}, torch {torch.__version__}, threads={torch.get_num_threads()}, "
