@@ -165,7 +165,8 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
         }
         for seed, e in sorted(seeds.items()):
             m = e["in_distribution"][policy]
-            per_seed_rows.append({"variant": variant, "seed": seed, "step": e["step"], **{
+            per_seed_rows.append({"variant": variant, "seed": seed, "step": e["step"],
+                                  "episodes": e.get("num_episodes", ""), **{
                 k: m[k] for k in ("return", "success_rate", "collision_rate", "timeout_rate", "fallback_rate",
                                   "cv_mean", "cv_p99")}})
     if "rpf" in evals:
@@ -211,4 +212,92 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
     return summary
 
 
-__all__ = ["VARIANTS", "agent_step", "evaluate_runs", "find_runs", "summarize"]
+def _steps_text(step: float) -> str:
+    return f"{step / 1e6:g}M" if step >= 1e6 else f"{step / 1e3:g}k"
+
+
+def _pm(d: dict[str, Any] | None, digits: int = 2) -> str:
+    if not d or d.get("mean") is None:
+        return "n/a"
+    return f"{d['mean']:.{digits}f} ± {d['std']:.{digits}f}"
+
+
+def claims_report(out_dir: str | Path) -> str:
+    """The paper's five claims (Sect. IV) beside what a summarised sweep measured, as a Markdown table,
+    from the files :func:`summarize` wrote to ``out_dir`` (``summary.json``, ``per_seed.csv``,
+    ``metrics_<agent>_seed<s>.csv``). Figures only: whether each claim is reproduced is for the reader.
+
+    Raises ``FileNotFoundError`` naming a missing file, ``ValueError`` if the summary lacks RPF or DQN.
+    """
+    out_dir = Path(out_dir)
+    summary = json.loads((out_dir / "summary.json").read_text())
+    seeds = summary["scale"]["seeds_per_agent"]
+    if not {"rpf", "dqn"} <= set(seeds):
+        raise ValueError(f"{out_dir / 'summary.json'} holds {sorted(seeds)}: the claims need rpf and dqn")
+    with open(out_dir / "per_seed.csv") as f:
+        per_seed: dict[str, list[dict[str, str]]] = {}
+        for row in csv.DictReader(f):
+            per_seed.setdefault(row["variant"], []).append(row)
+    curves = {}
+    for agent in ("rpf", "dqn"):
+        for seed in seeds[agent]:
+            with open(out_dir / f"metrics_{agent}_seed{seed}.csv") as f:
+                curves[agent, seed] = [(int(r["step"]), float(r["eval/success_rate"]), float(r["eval/return"]))
+                                       for r in csv.DictReader(f)]
+    ind, ood, beyond = summary["in_distribution"], summary["ood"], summary["beyond_paper"]
+    steps = summary["scale"]["steps"]
+
+    def first_success(agent: str) -> str:
+        firsts = [next((_steps_text(st) for st, sr, _ in curves[agent, s] if sr >= 0.9), "never") for s in seeds[agent]]
+        return ", ".join(firsts)
+
+    def late_return(agent: str) -> str:
+        means = [np.mean([r for st, _, r in curves[agent, s] if st >= steps / 2]) for s in seeds[agent]]
+        return _pm(_mean_std(means))
+
+    def collisions(variant: str) -> str:
+        rows = per_seed.get(variant, [])
+        if not rows or not all(r.get("episodes") for r in rows):
+            return "n/a"
+        n = sum(round(float(r["collision_rate"]) * int(r["episodes"])) for r in rows)
+        return f"{n} in {sum(int(r['episodes']) for r in rows)}"
+
+    def ood_sum(variant: str) -> float:
+        return sum(v["collision_rate"] for v in ood.get(variant, {}).values())
+
+    rpf_cv = sorted(per_seed["rpf"], key=lambda r: int(r["seed"]))
+    motion = beyond.get("cv_chosen_by_ego_motion", {})
+    top = next((k for k in motion if k.startswith("top")), None)
+    none, gated = ood_sum("rpf"), ood_sum("rpf_gated")
+    change = f" ({100 * (gated - none) / none:+.0f}%)" if none else ""
+    fallback = ", ".join(f"{v} m/s {x['fallback_rate']:.2f}" for v, x in ood.get("rpf_gated", {}).items())
+    rows = [
+        ("1", "RPF learns faster and reaches a higher return than DQN",
+         f"first test success ≥ 0.9 per seed: RPF {first_success('rpf')}; DQN {first_success('dqn')}. Mean test "
+         f"return over the evaluations from {_steps_text(steps / 2)} on: RPF {late_return('rpf')}, DQN "
+         f"{late_return('dqn')}. Final: return {_pm(ind['rpf']['return'])} vs {_pm(ind['dqn']['return'])}, success "
+         f"{_pm(ind['rpf']['success_rate'])} vs {_pm(ind['dqn']['success_rate'])}, collisions "
+         f"{_pm(ind['rpf']['collision_rate'], 3)} vs {_pm(ind['dqn']['collision_rate'], 3)}"),
+        ("2", "c_v of the chosen action settles near 0.04, 99th percentile near 0.15",
+         f"mean {summary['cv_chosen']['mean']:.3f}, p99 {summary['cv_chosen']['p99']:.2f} (per seed "
+         + ", ".join(f"{float(r['cv_mean']):.3f} / {float(r['cv_p99']):.2f}" for r in rpf_cv) + ")"
+         + (f"; moving (share {_pm(motion['moving']['share'])}): {_pm(motion['moving']['cv_mean'], 3)} / "
+            f"{_pm(motion['moving']['cv_p99'])}; standing (share {_pm(motion['stopped']['share'], 3)}): "
+            f"{_pm(motion['stopped']['cv_mean'], 3)} / {_pm(motion['stopped']['cv_p99'])}, "
+            f"share of the top 1% taken standing {_pm(motion[top])}" if motion and top else "")),
+        ("3", "the criterion (c_v^safe = 0.2) removes all collisions within the training distribution",
+         f"collisions in the test episodes: RPF without the criterion {collisions('rpf')}, with 0.2 "
+         f"{collisions('rpf_gated')}, with the suggested c_v^safe ({_pm(beyond.get('suggested_cv_safe'))}) "
+         f"{collisions('rpf_gated_suggested')}; DQN {collisions('dqn')}"),
+        ("4", "out of distribution the criterion avoids most collisions, while DQN collides",
+         f"collision rate summed over {', '.join(ood.get('rpf', {}))} m/s: RPF {none:.2f} without, {gated:.2f} with "
+         f"0.2{change}, {ood_sum('rpf_gated_suggested'):.2f} with the suggested value; DQN {ood_sum('dqn'):.2f}"),
+        ("5", "fallback use grows with the speed of the others",
+         f"episodes with a_safe at c_v^safe = 0.2: {fallback}"),
+    ]
+    head = (f"| # | the paper (Sect. IV) | measured here ({_steps_text(steps)} steps, "
+            f"{summary['scale']['seeds']} seeds) |\n|---|---|---|\n")
+    return head + "".join(f"| {n} | {claim} | {measured} |\n" for n, claim, measured in rows)
+
+
+__all__ = ["VARIANTS", "agent_step", "claims_report", "evaluate_runs", "find_runs", "summarize"]

@@ -3,6 +3,7 @@
     python scripts/reproduce.py train --sweep-dir outputs/paper_runs [--steps 1000000] [--jobs 2] [overrides...]
     python scripts/reproduce.py evaluate --sweep-dir outputs/paper_runs [--min-step N]
     python scripts/reproduce.py summarize --sweep-dir outputs/paper_runs --out outputs/paper [--min-step N]
+    python scripts/reproduce.py report --out outputs/paper     # the paper's claims beside the figures (claims.md)
 
 `train` runs `scripts/train.py -m experiment=paper training.seeds=[0,1,2,3,4] agent=rpf,dqn` with the
 joblib launcher: one population of the 5 seeds per agent, the two side by side (`--separate`: one job
@@ -17,16 +18,16 @@ import sys
 from pathlib import Path
 
 from rpf_torchrl.evaluation import AgentFileError
-from rpf_torchrl.reproduce import evaluate_runs, summarize
+from rpf_torchrl.reproduce import claims_report, evaluate_runs, summarize
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=["train", "evaluate", "summarize"])
+    p.add_argument("stage", choices=["train", "evaluate", "summarize", "report"])
     p.add_argument("--sweep-dir", default="outputs/paper_runs", help="where the runs live")
-    p.add_argument("--out", default="outputs/paper", help="summarize: where the committed results go")
+    p.add_argument("--out", default="outputs/paper", help="summarize/report: where the committed results go")
     p.add_argument("--steps", type=int, default=None, help="train: steps per run (default: the paper's 3M)")
     p.add_argument("--seeds", default="0,1,2,3,4", help="train: comma-separated seeds")
     p.add_argument("--agents", default="rpf,dqn", help="train: comma-separated agents")
@@ -52,10 +53,18 @@ def main(argv=None):
     try:
         if a.stage == "evaluate":
             evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step, force=a.force)
+        elif a.stage == "report":
+            table = claims_report(a.out)
+            (Path(a.out) / "claims.md").write_text(table)
+            print(table, end="")
         else:
             summary = summarize(a.sweep_dir, a.out, min_step=a.min_step)
             print(f"wrote {a.out}/summary.json (scale: {summary['scale']})")
     except AgentFileError as e:  # a broken agent.pt in the sweep: one line naming it
+        raise SystemExit(f"error: {e}") from None
+    except (FileNotFoundError, ValueError) as e:  # report: a missing or partial summary, one line naming it
+        if a.stage != "report":
+            raise
         raise SystemExit(f"error: {e}") from None
 
 

@@ -1,5 +1,6 @@
 """The reproduction stages on tiny runs: evaluate every run, then summary.json in the documented shape."""
 
+import csv
 import json
 import shutil
 import warnings
@@ -8,7 +9,7 @@ import pytest
 
 from rpf_torchrl.config import compose
 from rpf_torchrl.plotting import load_sweep
-from rpf_torchrl.reproduce import evaluate_runs, find_runs, summarize
+from rpf_torchrl.reproduce import claims_report, evaluate_runs, find_runs, summarize
 from rpf_torchrl.train import train
 
 TINY = ["training=debug", "training.total_steps=300", "evaluation.interval=300", "evaluation.num_episodes=4",
@@ -84,3 +85,24 @@ def test_summary_splits_cv_by_ego_motion(sweep, tmp_path):
     shares = motion["stopped"]["share"]["mean"] + motion["moving"]["share"]["mean"]
     assert abs(shares - 1.0) < 1e-9
     assert 0.0 <= motion["top1pct_share_stopped"]["mean"] <= 1.0
+
+
+def test_claims_report_tabulates_the_five_claims_from_the_summary(sweep, tmp_path):
+    evaluate_runs(sweep)
+    summarize(sweep, tmp_path)
+    table = claims_report(tmp_path)
+    lines = table.splitlines()
+    assert lines[0].startswith("| # | the paper") and "(0.3k steps, 2 seeds)" in lines[0]
+    assert [line.split(" | ")[0] for line in lines[2:]] == ["| 1", "| 2", "| 3", "| 4", "| 5"]
+    per_seed = {(r["variant"], r["seed"]): r for r in csv.DictReader(open(tmp_path / "per_seed.csv"))}
+    n = sum(round(float(per_seed["dqn", s]["collision_rate"]) * 4) for s in ("0", "1"))
+    assert f"DQN {n} in 8" in lines[4]  # 2 seeds x 4 test episodes, counted from per_seed.csv
+    assert "10 m/s" in lines[6] and "20 m/s" in lines[6]
+    (tmp_path / "metrics_dqn_seed1.csv").unlink()
+    with pytest.raises(FileNotFoundError, match="metrics_dqn_seed1.csv"):
+        claims_report(tmp_path)
+    s = json.loads((tmp_path / "summary.json").read_text())
+    del s["scale"]["seeds_per_agent"]["dqn"]
+    (tmp_path / "summary.json").write_text(json.dumps(s))
+    with pytest.raises(ValueError, match="need rpf and dqn"):
+        claims_report(tmp_path)

@@ -201,6 +201,18 @@ def test_reproduce_script_names_a_broken_agent_file_of_the_sweep(tmp_path):
         _script("reproduce").main(["evaluate", "--sweep-dir", str(tmp_path / "sweep"), "--min-step", "5"])
 
 
+def test_reproduce_report_writes_claims_md_or_names_the_missing_file(tmp_path, capsys):
+    with pytest.raises(SystemExit, match=re.escape(str(tmp_path / "summary.json"))):
+        _script("reproduce").main(["report", "--out", str(tmp_path)])
+    shipped = ROOT / "outputs" / "paper"
+    for name in ["summary.json", "per_seed.csv", *(p.name for p in shipped.glob("metrics_*_seed*.csv"))]:
+        shutil.copy(shipped / name, tmp_path / name)
+    _script("reproduce").main(["report", "--out", str(tmp_path)])
+    table = (tmp_path / "claims.md").read_text()
+    assert table == capsys.readouterr().out and table.count("\n") == 7
+    assert "RPF learns faster" in table and "fallback use grows" in table
+
+
 def test_reproduce_train_runs_one_population_per_agent(tmp_path):
     _run(["scripts/reproduce.py", "train", "--sweep-dir", str(tmp_path), "--steps", "300", "--seeds", "0,1",
           "--agents", "dqn", "--jobs", "1", "training.learning_starts=100", "training.replay_capacity=2000",
