@@ -72,16 +72,22 @@ def test_a_seed_of_a_population_resumes_alone(tmp_path):
 
 def test_a_killed_population_resumes_regrouped(tmp_path):
     # a population can be split (or merged) at a checkpoint, e.g. onto two cores: seeds [0,1,2] killed at
-    # 400 steps and finished as the populations [2,0] and [1] end bit for bit as the uninterrupted run
+    # 400 steps and finished as the populations [2,0] and [1] end bit for bit as the uninterrupted run;
+    # [1] runs in a population folder of its own, its seed folder moved there (two processes cannot share
+    # a population folder: each locks it), [2,0] in the old one
+    import shutil
+
     base = TINY + ["agent=rpf"]
     train(compose(base + ["training.seeds=[0,1,2]"]), run_dir=tmp_path / "full")
     train(compose(base + ["training.seeds=[0,1,2]", "training.stop_after_steps=400"]), run_dir=tmp_path / "split")
+    (tmp_path / "other").mkdir()
+    shutil.move(tmp_path / "split" / "rpf_seed1", tmp_path / "other" / "rpf_seed1")
     train(compose(base + ["training.seeds=[2,0]"]), run_dir=tmp_path / "split")
-    train(compose(base + ["training.seeds=[1]"]), run_dir=tmp_path / "split")
-    for seed in (0, 1, 2):
+    train(compose(base + ["training.seeds=[1]"]), run_dir=tmp_path / "other")
+    for seed, folder in ((0, "split"), (1, "other"), (2, "split")):
         name = f"rpf_seed{seed}"
-        assert _bytes(tmp_path / "full" / name / "metrics.csv") == _bytes(tmp_path / "split" / name / "metrics.csv")
-        a, b = _net(tmp_path / "full" / name), _net(tmp_path / "split" / name)
+        assert _bytes(tmp_path / "full" / name / "metrics.csv") == _bytes(tmp_path / folder / name / "metrics.csv")
+        a, b = _net(tmp_path / "full" / name), _net(tmp_path / folder / name)
         assert all(torch.equal(a[k], b[k]) for k in a)
 
 
