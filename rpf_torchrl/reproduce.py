@@ -224,6 +224,7 @@ def _pm(d: dict[str, Any] | None, digits: int = 2) -> str:
 
 def claims_report(out_dir: str | Path) -> str:
     """The paper's five claims (Sect. IV) beside what a summarised sweep measured, as a Markdown table,
+    then a second one of the figures beyond the paper (AUCs of c_v, the suggested c_v^safe against 0.2),
     from the files :func:`summarize` wrote to ``out_dir`` (``summary.json``, ``per_seed.csv``,
     ``metrics_<agent>_seed<s>.csv``). Figures only: whether each claim is reproduced is for the reader.
 
@@ -297,7 +298,26 @@ def claims_report(out_dir: str | Path) -> str:
     ]
     head = (f"| # | the paper (Sect. IV) | measured here ({_steps_text(steps)} steps, "
             f"{summary['scale']['seeds']} seeds) |\n|---|---|---|\n")
-    return head + "".join(f"| {n} | {claim} | {measured} |\n" for n, claim, measured in rows)
+    table = head + "".join(f"| {n} | {claim} | {measured} |\n" for n, claim, measured in rows)
+    by_speed = beyond.get("auc_ood_vs_in_distribution_by_speed", {})
+    fastest = max(ood.get("rpf_gated", {"": 0}), key=lambda v: float(v) if v else 0.0)
+    beyond_rows = [
+        ("ROC AUC of the per-episode maximum c_v, collision vs normal episodes (all test sets)",
+         _pm(beyond.get("auc_collision_vs_normal_all_sets"))),
+        ("ROC AUC, OOD vs in-distribution episodes (pooled; by speed)",
+         _pm(beyond.get("auc_ood_vs_in_distribution")) + "; "
+         + ", ".join(f"{v}: {_pm(x)}" for v, x in by_speed.items())),
+        ("suggested c_v^safe vs 0.2: in-distribution collisions / episodes with a_safe",
+         f"{_pm(beyond.get('suggested_cv_safe'))}: {collisions('rpf_gated_suggested')} / "
+         f"{_pm(ind.get('rpf_gated_suggested', {}).get('fallback_rate'))} vs 0.2: {collisions('rpf_gated')} / "
+         f"{_pm(ind.get('rpf_gated', {}).get('fallback_rate'))}"),
+        (f"suggested vs 0.2 out of distribution: summed collisions / episodes with a_safe at {fastest} m/s",
+         f"{ood_sum('rpf_gated_suggested'):.2f} / "
+         f"{ood.get('rpf_gated_suggested', {}).get(fastest, {}).get('fallback_rate', float('nan')):.2f} vs "
+         f"{gated:.2f} / {ood.get('rpf_gated', {}).get(fastest, {}).get('fallback_rate', float('nan')):.2f}"),
+    ]
+    return (table + "\n| beyond the paper | measured here |\n|---|---|\n"
+            + "".join(f"| {what} | {measured} |\n" for what, measured in beyond_rows))
 
 
 __all__ = ["VARIANTS", "agent_step", "claims_report", "evaluate_runs", "find_runs", "summarize"]

@@ -93,7 +93,9 @@ def test_claims_report_tabulates_the_five_claims_from_the_summary(sweep, tmp_pat
     table = claims_report(tmp_path)
     lines = table.splitlines()
     assert lines[0].startswith("| # | the paper") and "(0.3k steps, 2 seeds)" in lines[0]
-    assert [line.split(" | ")[0] for line in lines[2:]] == ["| 1", "| 2", "| 3", "| 4", "| 5"]
+    assert [line.split(" | ")[0] for line in lines[2:7]] == ["| 1", "| 2", "| 3", "| 4", "| 5"]
+    assert lines[7] == "" and lines[8].startswith("| beyond the paper") and len(lines) == 14
+    assert "in 8 /" in lines[12]  # the suggested c_v^safe's in-distribution collisions, counted
     per_seed = {(r["variant"], r["seed"]): r for r in csv.DictReader(open(tmp_path / "per_seed.csv"))}
     n = sum(round(float(per_seed["dqn", s]["collision_rate"]) * 4) for s in ("0", "1"))
     assert f"DQN {n} in 8" in lines[4]  # 2 seeds x 4 test episodes, counted from per_seed.csv
