@@ -300,7 +300,12 @@ def claims_report(out_dir: str | Path) -> str:
             f"{summary['scale']['seeds']} seeds) |\n|---|---|---|\n")
     table = head + "".join(f"| {n} | {claim} | {measured} |\n" for n, claim, measured in rows)
     by_speed = beyond.get("auc_ood_vs_in_distribution_by_speed", {})
-    fastest = max(ood.get("rpf_gated", {"": 0}), key=lambda v: float(v) if v else 0.0)
+    fastest = max(ood.get("rpf_gated", {}), key=float, default=None)
+
+    def fallback_at(variant: str, speed: str | None) -> str:
+        rate = ood.get(variant, {}).get(speed, {}).get("fallback_rate")
+        return "n/a" if rate is None else f"{rate:.2f}"
+
     beyond_rows = [
         ("ROC AUC of the per-episode maximum c_v, collision vs normal episodes (all test sets)",
          _pm(beyond.get("auc_collision_vs_normal_all_sets"))),
@@ -312,9 +317,8 @@ def claims_report(out_dir: str | Path) -> str:
          f"{_pm(ind.get('rpf_gated_suggested', {}).get('fallback_rate'))} vs 0.2: {collisions('rpf_gated')} / "
          f"{_pm(ind.get('rpf_gated', {}).get('fallback_rate'))}"),
         (f"suggested vs 0.2 out of distribution: summed collisions / episodes with a_safe at {fastest} m/s",
-         f"{ood_sum('rpf_gated_suggested'):.2f} / "
-         f"{ood.get('rpf_gated_suggested', {}).get(fastest, {}).get('fallback_rate', float('nan')):.2f} vs "
-         f"{gated:.2f} / {ood.get('rpf_gated', {}).get(fastest, {}).get('fallback_rate', float('nan')):.2f}"),
+         f"{ood_sum('rpf_gated_suggested'):.2f} / {fallback_at('rpf_gated_suggested', fastest)} vs "
+         f"{gated:.2f} / {fallback_at('rpf_gated', fastest)}"),
     ]
     return (table + "\n| beyond the paper | measured here |\n|---|---|\n"
             + "".join(f"| {what} | {measured} |\n" for what, measured in beyond_rows))

@@ -54,17 +54,16 @@ def main(argv=None):
         if a.stage == "evaluate":
             evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step, force=a.force)
         elif a.stage == "report":
-            table = claims_report(a.out)
+            try:
+                table = claims_report(a.out)
+            except (FileNotFoundError, ValueError) as e:  # a missing or partial summary: one line naming it
+                raise SystemExit(f"error: {e}") from None
             (Path(a.out) / "claims.md").write_text(table)
             print(table, end="")
         else:
             summary = summarize(a.sweep_dir, a.out, min_step=a.min_step)
             print(f"wrote {a.out}/summary.json (scale: {summary['scale']})")
     except AgentFileError as e:  # a broken agent.pt in the sweep: one line naming it
-        raise SystemExit(f"error: {e}") from None
-    except (FileNotFoundError, ValueError) as e:  # report: a missing or partial summary, one line naming it
-        if a.stage != "report":
-            raise
         raise SystemExit(f"error: {e}") from None
 
 

@@ -40,7 +40,7 @@ from tensordict import TensorDict
 from rpf_torchrl.data import BootstrapReplayBuffer
 from rpf_torchrl.modules import EnsembleQNetwork
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
-from rpf_torchrl.train import PRIOR_KEYS, own_member
+from rpf_torchrl.train import PRIOR_KEYS, flush_denormal_enabled, own_member
 
 from rpf_torchrl.layout import N_ACTIONS, OBS_DIM  # noqa: E402
 
@@ -141,11 +141,12 @@ class _SubnormalAdam:
             for p, rare in zip(self.params, self.rare):
                 self.optim.state[p]["exp_avg"].masked_fill_(rare, 1.1e-38)
         self.steps += 1
+        before = flush_denormal_enabled()
         torch.set_flush_denormal(self.flush)
         try:
             self.optim.step()
         finally:
-            torch.set_flush_denormal(False)
+            torch.set_flush_denormal(before)
 
 
 def _time(fn: Callable[[], object]) -> float:
