@@ -78,7 +78,7 @@ def _prefill(trainer: Trainer, n: int) -> None:
     td["next", "observation"].uniform_(-1, 1)
     td["next", "truncated"].zero_()
     if trainer.net.prior is not None:
-        p = trainer.net.prior_values(td["observation"][0, :1])  # [1, K, A] (a row of seed 0)
+        p = trainer.net.prior_values(td["observation"][:, 0])  # [S, K, A] (a row of each seed)
         shape = (S, n, *p.shape[1:])
         td.set(PRIOR_KEYS[0], torch.randn(shape))
         td.set(PRIOR_KEYS[1], torch.randn(shape))

@@ -50,3 +50,9 @@ def test_train_benchmark_compares_the_same_replay_reads(capsys):
     out = bench_train.main(["--steps", "100", "--warmup", "100", "--compare-replay-read", "--prefill", "1000"])
     assert {"rpf", "rpf_torchrl_read", "dqn", "dqn_torchrl_read"} == set(out)
     assert "whole-TensorDict read" in capsys.readouterr().out
+
+
+def test_train_benchmark_prefills_a_population_with_a_prior():
+    # the prefill's prior values come from one row of each seed (a population's prior needs S-divisible rows)
+    sps = bench_train.measure("rpf", steps=100, warmup=100, num_envs=1, steps_per_collect=1, seeds=[0, 1], prefill=50)
+    assert sps > 0
