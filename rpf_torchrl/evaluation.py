@@ -61,6 +61,14 @@ class Episodes:
     fallback_TN: np.ndarray
     action_TN: np.ndarray  # -1 after the episode ended
     ego_speed_TN: np.ndarray  # the ego's speed [m/s] when it decided; NaN after the episode ended
+    #: the ego's front bumper's distance [m] to the near edge of the nearest occupied crossing it has not
+    #: cleared, when it decided (negative: past that edge, the stop point, inside the crossing); NaN when
+    #: no such crossing or after the episode ended. Defaults to all-NaN for records made without it.
+    ego_gap_TN: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.ego_gap_TN is None:
+            self.ego_gap_TN = np.full(self.cv_TN.shape, np.nan)
 
     def cv_values(self) -> np.ndarray:
         """c_v of the recommended action at every decision of every episode."""
@@ -103,6 +111,32 @@ class Episodes:
         out[f"top{top:g}pct_share_stopped"] = top_share
         return out
 
+    def collision_account(self, plain: "Episodes | None" = None, *, fallback_decel: float) -> list[dict[str, Any]]:
+        """One record per collision episode of this (gated) policy: how the same test episode ended for the
+        ``plain`` policy (``"goal"``, ``"collision"`` or ``"timeout"``; ``None`` without it), the number of
+        decisions and of fallback decisions, and at the first fallback decision its index, the decisions
+        left to the collision, c_v, the ego's speed and gap to the crossing (``ego_gap_TN``) and whether a
+        stop at ``fallback_decel`` [m/s²] fits in that gap (``could_stop``: v² / (2 a) <= gap)."""
+        records = []
+        for n in np.flatnonzero(self.collision):
+            end = int(self.length[n])
+            fb = np.flatnonzero(self.fallback_TN[:end, n])
+            rec: dict[str, Any] = {"episode": int(n), "decisions": end, "fallback_decisions": int(fb.size)}
+            if plain is not None:
+                rec["plain_outcome"] = ("goal" if plain.goal[n] else "collision" if plain.collision[n]
+                                        else "timeout" if plain.timeout[n] else "other")
+            if fb.size:
+                t = int(fb[0])
+                v, gap = float(self.ego_speed_TN[t, n]), float(self.ego_gap_TN[t, n])
+                stop = v * v / (2 * fallback_decel)
+                rec["first_fallback"] = {
+                    "decision": t, "decisions_to_collision": end - 1 - t, "cv": float(self.cv_TN[t, n]),
+                    "ego_speed": v, "ego_gap": None if math.isnan(gap) else gap, "stopping_distance": stop,
+                    "could_stop": None if math.isnan(gap) else bool(stop <= gap),
+                }
+            records.append(rec)
+        return records
+
     def cv_before_collisions(self, horizon: int = 20) -> list[list[float]]:
         """For each collision episode, c_v of its last ``horizon`` decisions (the last one is the collision)."""
         traces = []
@@ -141,8 +175,10 @@ class TestSet:
         collision = torch.zeros(n, dtype=torch.bool)
         timeout = torch.zeros(n, dtype=torch.bool)
         length = torch.zeros(n, dtype=torch.long)
-        cvs, fallbacks, actions, ego_speeds = [], [], [], []
+        cvs, fallbacks, actions, ego_speeds, ego_gaps = [], [], [], [], []
         speed_index = OBS_FEATURES.index("v_e")
+        edge_index = [i for i, name in enumerate(OBS_FEATURES) if name.startswith("ps_e_")]
+        cleared = env_cfg.lane_width + env_cfg.vehicle_length  # bumper this far past the near edge: rear out
         was_training = net.training
         net.eval()
         try:
@@ -155,6 +191,9 @@ class TestSet:
                     actions.append(torch.where(alive, td["action"], -1))
                     ego_speed = td["observation"][..., speed_index] * env_cfg.obs_speed_scale
                     ego_speeds.append(torch.where(alive, ego_speed, torch.nan))
+                    edge = td["observation"][..., edge_index] * env_cfg.obs_distance_scale  # empty slot: -scale
+                    gap = torch.where(edge >= -cleared, edge, torch.inf).amin(-1)
+                    ego_gaps.append(torch.where(alive & gap.isfinite(), gap, torch.nan))
                     td = env.step(td)
                     nxt = td["next"]
                     returns += nxt["reward"].squeeze(-1) * alive
@@ -183,6 +222,7 @@ class TestSet:
             fallback_TN=fallback_TN,
             action_TN=torch.stack(actions).numpy(),
             ego_speed_TN=torch.stack(ego_speeds).float().numpy(),
+            ego_gap_TN=torch.stack(ego_gaps).float().numpy(),
         )
 
     def evaluate(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf,
@@ -281,7 +321,8 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
 
     In distribution: without the criterion, with ``cv_safe`` (default ``agent.cv_safe``) and with the
     suggested value; out of distribution: the same three policies at each speed of ``ood_speeds``.
-    Also the c_v percentiles, the c_v trace before each collision, and ROC AUCs of the per-episode
+    Also the c_v percentiles, the c_v trace before each collision, an account of each in-distribution
+    collision of the gated policies (:meth:`Episodes.collision_account`), and ROC AUCs of the per-episode
     maximum c_v for separating collision episodes (in distribution) and OOD episodes from normal ones.
     """
     ecfg = cfg.evaluation
@@ -306,9 +347,12 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
         "cv_before_collision": plain.cv_before_collisions(),
         "cv_before_collision_ood": {},  # speed -> traces, policy without the criterion
     }
+    result["gated_collisions"] = {}  # in distribution: each collision of a gated policy, beside the plain one
     for name, thr in policies.items():
         if name != "greedy":
-            result["in_distribution"][name] = ts.evaluate(net, cv_safe=thr)
+            eps = ts.run(net, cv_safe=thr)
+            result["in_distribution"][name] = eps.metrics(ecfg.cv_percentiles)
+            result["gated_collisions"][name] = eps.collision_account(plain, fallback_decel=cfg.env.fallback_max_decel)
     ood_max_cv = []
     for v in speeds:
         row = {}

@@ -195,6 +195,13 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
                    for group in ("stopped", "moving")},
                 top: _mean_std_defined([m[top] for m in motion]),
             }
+        accounts = {seed: e["gated_collisions"] for seed, e in evals["rpf"].items() if "gated_collisions" in e}
+        if accounts:  # each in-distribution collision of a gated policy (evaluations since it exists)
+            summary["beyond_paper"]["gated_collisions"] = {
+                policy: _collision_tally([dict(seed=seed, **r) for seed, a in sorted(accounts.items())
+                                          for r in a.get(policy, [])])
+                for policy in ("gated", "gated_suggested")
+            }
     # strict JSON (no NaN/Infinity), so that any JSON reader takes it: undefined values are null
     (out_dir / "summary.json").write_text(json.dumps(_finite_or_null(summary), indent=2, allow_nan=False))
     with open(out_dir / "per_seed.csv", "w", newline="") as f:
@@ -210,6 +217,18 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
         shutil.copy(seeds[min(seeds)] / "agent.pt", agents_dir / f"{agent}.pt")
     plot_all(folder, out_dir / "figures", min_step=min_step)
     return summary
+
+
+def _collision_tally(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Counts over :meth:`~rpf_torchrl.evaluation.Episodes.collision_account` records (with their seed)."""
+    first = [r["first_fallback"] for r in records if "first_fallback" in r]
+    return {
+        "collisions": len(records),
+        "plain_outcome": {k: sum(r.get("plain_outcome") == k for r in records) for k in ("goal", "collision", "timeout")},
+        "fallback_acted": len(first),
+        "fallback_could_not_stop": sum(f["could_stop"] is False for f in first),
+        "records": records,
+    }
 
 
 def _steps_text(step: float) -> str:
@@ -272,6 +291,16 @@ def claims_report(out_dir: str | Path) -> str:
     none, gated = ood_sum("rpf"), ood_sum("rpf_gated")
     change = f" ({100 * (gated - none) / none:+.0f}%)" if none else ""
     fallback = ", ".join(f"{v} m/s {x['fallback_rate']:.2f}" for v, x in ood.get("rpf_gated", {}).items())
+
+    def account(policy: str) -> str:
+        t = beyond.get("gated_collisions", {}).get(policy)
+        if not t or not t["collisions"]:
+            return ""
+        p = t["plain_outcome"]
+        return (f" [{t['collisions']}: without the criterion {p['collision']} collided too, {p['goal']} reached "
+                f"the goal, {p['timeout']} timed out; the fallback acted in {t['fallback_acted']}, "
+                f"{t['fallback_could_not_stop']} of them too late to stop before the crossing]")
+
     rows = [
         ("1", "RPF learns faster and reaches a higher return than DQN",
          f"first test success ≥ 0.9 per seed: RPF {first_success('rpf')}; DQN {first_success('dqn')}. Mean test "
@@ -288,8 +317,9 @@ def claims_report(out_dir: str | Path) -> str:
             f"share of the top 1% taken standing {_pm(motion[top])}" if motion and top else "")),
         ("3", "the criterion (c_v^safe = 0.2) removes all collisions within the training distribution",
          f"collisions in the test episodes: RPF without the criterion {collisions('rpf')}, with 0.2 "
-         f"{collisions('rpf_gated')}, with the suggested c_v^safe ({_pm(beyond.get('suggested_cv_safe'))}) "
-         f"{collisions('rpf_gated_suggested')}; DQN {collisions('dqn')}"),
+         f"{collisions('rpf_gated')}{account('gated')}, with the suggested c_v^safe "
+         f"({_pm(beyond.get('suggested_cv_safe'))}) {collisions('rpf_gated_suggested')}"
+         f"{account('gated_suggested')}; DQN {collisions('dqn')}"),
         ("4", "out of distribution the criterion avoids most collisions, while DQN collides",
          f"collision rate summed over {', '.join(ood.get('rpf', {}))} m/s: RPF {none:.2f} without, {gated:.2f} with "
          f"0.2{change}, {ood_sum('rpf_gated_suggested'):.2f} with the suggested value; DQN {ood_sum('dqn'):.2f}"),

@@ -57,6 +57,47 @@ def test_test_set_records_the_ego_speed_of_every_decision():
     assert len(np.unique(np.round(speeds, 3))) > 3  # the speed changes within the episodes
 
 
+
+def test_test_set_records_the_ego_gap_to_the_crossing():
+    env_cfg, eval_cfg = IntersectionConfig(), EvaluationConfig(num_episodes=6)
+    torch.manual_seed(0)
+    eps = TestSet(env_cfg, eval_cfg).run(EnsembleQNetwork(num_members=3))
+    assert eps.ego_gap_TN.shape == eps.cv_TN.shape
+    assert np.isnan(eps.ego_gap_TN[np.isnan(eps.cv_TN)]).all()  # nothing after the end
+    obs = IntersectionEnv(env_cfg, batch_size=[6], seed=eval_cfg.seed).reset()["observation"]
+    edges = obs[:, [i for i, f in enumerate(OBS_FEATURES) if f.startswith("ps_e_")]] * env_cfg.obs_distance_scale
+    active = obs[:, [i for i, f in enumerate(OBS_FEATURES) if f.startswith("v_o_")]] >= 0  # empty slots: -1
+    expected = torch.where(active, edges, torch.inf).amin(1).numpy()  # at the start every crossing is ahead
+    np.testing.assert_allclose(eps.ego_gap_TN[0], expected, rtol=1e-6)
+    assert (eps.ego_gap_TN[0] > 30).all()  # the ego starts 50-60 m before its crossing
+    gaps = eps.ego_gap_TN[~np.isnan(eps.ego_gap_TN)]
+    assert gaps.min() >= -(env_cfg.lane_width + env_cfg.vehicle_length)  # cleared crossings are left out
+
+
+def test_collision_account_tells_each_gated_collision_beside_the_plain_policy():
+    nan = math.nan
+    # three episodes: 0 collides at decision 2 after a fallback at 1 (10 m/s, 3 m from the crossing: a stop
+    # at 10 m/s² needs 5 m); 1 collides with no fallback; 2 reaches the goal
+    cv = [[0.1, 0.1, 0.1], [0.3, 0.1, 0.1], [0.2, nan, 0.1]]
+    gated = _episodes(cv, [[12.0, 8.0, 9.0], [10.0, 9.0, 9.0], [6.0, nan, 9.0]])
+    gated.collision = np.array([True, True, False])
+    gated.length = np.array([3, 2, 3])
+    gated.fallback_TN = np.array([[False, False, False], [True, False, False], [True, False, True]])
+    gated.ego_gap_TN = np.array([[9.0, 20.0, 30.0], [3.0, 15.0, 25.0], [-1.0, nan, 20.0]])
+    plain = _episodes(cv, [[0.0] * 3] * 3)
+    plain.goal, plain.collision = np.array([True, False, True]), np.array([False, True, False])
+    first, second = gated.collision_account(plain, fallback_decel=10.0)
+    assert first["episode"] == 0 and first["plain_outcome"] == "goal"
+    assert first["decisions"] == 3 and first["fallback_decisions"] == 2
+    f = first["first_fallback"]
+    assert f["decision"] == 1 and f["decisions_to_collision"] == 1 and f["cv"] == pytest.approx(0.3)
+    assert f["ego_speed"] == 10.0 and f["ego_gap"] == 3.0 and f["stopping_distance"] == pytest.approx(5.0)
+    assert f["could_stop"] is False
+    assert second == {"episode": 1, "decisions": 2, "fallback_decisions": 0, "plain_outcome": "collision"}
+    assert gated.collision_account(plain, fallback_decel=20.0)[0]["first_fallback"]["could_stop"] is True
+    assert "plain_outcome" not in gated.collision_account(fallback_decel=10.0)[0]
+
+
 SHIPPED = Path(__file__).resolve().parent.parent / "outputs" / "paper" / "agents" / "rpf.pt"
 
 

@@ -108,3 +108,23 @@ def test_claims_report_tabulates_the_five_claims_from_the_summary(sweep, tmp_pat
     (tmp_path / "summary.json").write_text(json.dumps(s))
     with pytest.raises(ValueError, match="need rpf and dqn"):
         claims_report(tmp_path)
+
+
+def test_summary_tallies_the_gated_collisions_and_the_report_tells_them(sweep, tmp_path):
+    evaluate_runs(sweep)
+    s = summarize(sweep, tmp_path)
+    per_seed = {(r["variant"], r["seed"]): r for r in csv.DictReader(open(tmp_path / "per_seed.csv"))}
+    for policy, variant in (("gated", "rpf_gated"), ("gated_suggested", "rpf_gated_suggested")):
+        t = s["beyond_paper"]["gated_collisions"][policy]
+        n = sum(round(float(per_seed[variant, seed]["collision_rate"]) * 4) for seed in ("0", "1"))
+        assert t["collisions"] == len(t["records"]) == n  # one record per collision of the gated policy
+        assert sum(t["plain_outcome"].values()) == n and t["fallback_acted"] <= n
+        assert all(r["seed"] in (0, 1) and 0 <= r["episode"] < 4 for r in t["records"])
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    on_disk["beyond_paper"]["gated_collisions"]["gated"] = {
+        "collisions": 2, "plain_outcome": {"goal": 1, "collision": 1, "timeout": 0}, "fallback_acted": 1,
+        "fallback_could_not_stop": 1, "records": []}
+    (tmp_path / "summary.json").write_text(json.dumps(on_disk))
+    claim3 = claims_report(tmp_path).splitlines()[4]
+    assert ("[2: without the criterion 1 collided too, 1 reached the goal, 0 timed out; the fallback acted in 1, "
+            "1 of them too late to stop before the crossing]") in claim3
