@@ -111,6 +111,32 @@ class Episodes:
         out[f"top{top:g}pct_share_stopped"] = top_share
         return out
 
+    def cv_by_situation(self, *, stopped_below: float = 1.0, top: float = 1.0) -> dict[str, Any]:
+        """c_v of the recommended action by where the ego was when it decided: ``standing`` (speed below
+        ``stopped_below`` m/s), else ``approaching`` (before the near edge of the next occupied crossing,
+        ``ego_gap_TN >= 0``), ``crossing`` (past that edge, not yet clear) or ``cleared`` (no occupied
+        crossing left ahead): per group the share of decisions, mean and 99th percentile of c_v, and the
+        share of the ``top`` % highest-c_v decisions it holds."""
+        alive = ~np.isnan(self.cv_TN)
+        cv, speed, gap = self.cv_TN[alive], self.ego_speed_TN[alive], self.ego_gap_TN[alive]
+        standing = speed < stopped_below
+        groups = {
+            "standing": standing,
+            "approaching": ~standing & (gap >= 0),
+            "crossing": ~standing & (gap < 0),
+            "cleared": ~standing & np.isnan(gap),
+        }
+        is_top = cv >= np.percentile(cv, 100 - top) if cv.size else np.zeros(0, bool)
+        out: dict[str, Any] = {"stopped_below_mps": stopped_below, "top_pct": top}
+        for name, sel in groups.items():
+            out[name] = {
+                "share": float(sel.mean()) if cv.size else float("nan"),
+                "cv_mean": float(cv[sel].mean()) if sel.any() else float("nan"),
+                "cv_p99": float(np.percentile(cv[sel], 99)) if sel.any() else float("nan"),
+                "top_share": float(sel[is_top].mean()) if is_top.any() else float("nan"),
+            }
+        return out
+
     def collision_account(self, plain: "Episodes | None" = None, *, fallback_decel: float) -> list[dict[str, Any]]:
         """One record per collision episode of this (gated) policy: how the same test episode ended for the
         ``plain`` policy (``"goal"``, ``"collision"`` or ``"timeout"``; ``None`` without it), the number of
@@ -344,6 +370,7 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
         "in_distribution": {"greedy": plain.metrics(ecfg.cv_percentiles)},
         "ood": {},
         "cv_by_ego_motion": plain.cv_by_ego_motion(),  # in distribution, policy without the criterion
+        "cv_by_situation": plain.cv_by_situation(),  # the same, by where the ego was
         "cv_before_collision": plain.cv_before_collisions(),
         "cv_before_collision_ood": {},  # speed -> traces, policy without the criterion
     }

@@ -195,6 +195,14 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
                    for group in ("stopped", "moving")},
                 top: _mean_std_defined([m[top] for m in motion]),
             }
+        situation = [e["cv_by_situation"] for e in rpf if "cv_by_situation" in e]
+        if situation:  # where the ego was at the chosen action's c_v (evaluations since it exists)
+            groups = [k for k, v in situation[0].items() if isinstance(v, dict)]
+            summary["beyond_paper"]["cv_chosen_by_situation"] = {
+                "stopped_below_mps": situation[0]["stopped_below_mps"], "top_pct": situation[0]["top_pct"],
+                **{g: {k: _mean_std_defined([m[g][k] for m in situation]) for k in ("share", "cv_mean", "cv_p99", "top_share")}
+                   for g in groups},
+            }
         accounts = {seed: e["gated_collisions"] for seed, e in evals["rpf"].items() if "gated_collisions" in e}
         if accounts:  # each in-distribution collision of a gated policy (evaluations since it exists)
             summary["beyond_paper"]["gated_collisions"] = {
@@ -350,6 +358,13 @@ def claims_report(out_dir: str | Path) -> str:
          f"{ood_sum('rpf_gated_suggested'):.2f} / {fallback_at('rpf_gated_suggested', fastest)} vs "
          f"{gated:.2f} / {fallback_at('rpf_gated', fastest)}"),
     ]
+    situation = beyond.get("cv_chosen_by_situation")
+    if situation:
+        groups = [g for g, v in situation.items() if isinstance(v, dict)]
+        beyond_rows.append((
+            f"where the ego was at the decisions: share of all / of c_v's top {situation['top_pct']:g}%, c_v mean / p99",
+            "; ".join(f"{g} {_pm(situation[g]['share'])} / {_pm(situation[g]['top_share'])}, "
+                      f"{_pm(situation[g]['cv_mean'], 3)} / {_pm(situation[g]['cv_p99'])}" for g in groups)))
     return (table + "\n| beyond the paper | measured here |\n|---|---|\n"
             + "".join(f"| {what} | {measured} |\n" for what, measured in beyond_rows))
 

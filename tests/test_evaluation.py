@@ -74,6 +74,19 @@ def test_test_set_records_the_ego_gap_to_the_crossing():
     assert gaps.min() >= -(env_cfg.lane_width + env_cfg.vehicle_length)  # cleared crossings are left out
 
 
+def test_cv_by_situation_splits_the_decisions_by_where_the_ego_was():
+    nan = math.nan
+    # 5 decisions: standing (0.5 m/s), approaching (gap 20 m), crossing (gap -2 m), cleared (no gap) twice
+    eps = _episodes([[0.1, 0.9], [0.2, 0.3], [0.05, nan]], [[0.5, 10.0], [10.0, 10.0], [10.0, nan]])
+    eps.ego_gap_TN = np.array([[30.0, 20.0], [-2.0, nan], [nan, nan]])
+    m = eps.cv_by_situation(top=20)
+    assert m["standing"]["share"] == pytest.approx(1 / 5) and m["standing"]["cv_mean"] == pytest.approx(0.1)
+    assert m["approaching"]["cv_mean"] == pytest.approx(0.9) and m["approaching"]["top_share"] == 1.0
+    assert m["crossing"]["cv_mean"] == pytest.approx(0.2) and m["crossing"]["top_share"] == 0.0
+    assert m["cleared"]["share"] == pytest.approx(2 / 5) and m["cleared"]["cv_mean"] == pytest.approx(0.175)
+    assert sum(m[g]["share"] for g in ("standing", "approaching", "crossing", "cleared")) == pytest.approx(1.0)
+
+
 def test_collision_account_tells_each_gated_collision_beside_the_plain_policy():
     nan = math.nan
     # three episodes: 0 collides at decision 2 after a fallback at 1 (10 m/s, 3 m from the crossing: a stop
