@@ -139,26 +139,36 @@ class Episodes:
 
     def collision_account(self, plain: "Episodes | None" = None, *, fallback_decel: float) -> list[dict[str, Any]]:
         """One record per collision episode of this (gated) policy: how the same test episode ended for the
-        ``plain`` policy (``"goal"``, ``"collision"`` or ``"timeout"``; ``None`` without it), the number of
-        decisions and of fallback decisions, and at the first fallback decision its index, the decisions
-        left to the collision, c_v, the ego's speed and gap to the crossing (``ego_gap_TN``) and whether a
-        stop at ``fallback_decel`` [m/s²] fits in that gap (``could_stop``: v² / (2 a) <= gap)."""
+        ``plain`` policy (``"goal"``, ``"collision"`` or ``"timeout"``; absent without it), the number of
+        decisions and of fallback decisions, the ego's speed and gap to the crossing (``ego_gap_TN``) at its
+        last decision, and, where the fallback acted, at the onset of its last stretch of fallback decisions
+        (the one nearest the collision): the decision, the decisions left to the collision, c_v, the ego's
+        speed and gap, whether a stop at ``fallback_decel`` [m/s²] fits in that gap (``could_stop``:
+        v² / (2 a) <= gap) and whether the fallback still acted at the last decision."""
+        def nan_none(x: float) -> float | None:
+            return None if math.isnan(x) else x
+
         records = []
         for n in np.flatnonzero(self.collision):
             end = int(self.length[n])
-            fb = np.flatnonzero(self.fallback_TN[:end, n])
-            rec: dict[str, Any] = {"episode": int(n), "decisions": end, "fallback_decisions": int(fb.size)}
+            fb = self.fallback_TN[:end, n]
+            rec: dict[str, Any] = {"episode": int(n), "decisions": end, "fallback_decisions": int(fb.sum())}
             if plain is not None:
                 rec["plain_outcome"] = ("goal" if plain.goal[n] else "collision" if plain.collision[n]
                                         else "timeout" if plain.timeout[n] else "other")
-            if fb.size:
-                t = int(fb[0])
+            rec["last_decision"] = {"ego_speed": float(self.ego_speed_TN[end - 1, n]),
+                                    "ego_gap": nan_none(float(self.ego_gap_TN[end - 1, n]))}
+            if fb.any():
+                last = int(np.flatnonzero(fb)[-1])
+                t = last
+                while t > 0 and fb[t - 1]:
+                    t -= 1
                 v, gap = float(self.ego_speed_TN[t, n]), float(self.ego_gap_TN[t, n])
                 stop = v * v / (2 * fallback_decel)
-                rec["first_fallback"] = {
-                    "decision": t, "decisions_to_collision": end - 1 - t, "cv": float(self.cv_TN[t, n]),
-                    "ego_speed": v, "ego_gap": None if math.isnan(gap) else gap, "stopping_distance": stop,
-                    "could_stop": None if math.isnan(gap) else bool(stop <= gap),
+                rec["last_fallback"] = {
+                    "onset": t, "decisions_to_collision": end - 1 - t, "active_at_last_decision": last == end - 1,
+                    "cv": float(self.cv_TN[t, n]), "ego_speed": v, "ego_gap": nan_none(gap),
+                    "stopping_distance": stop, "could_stop": None if math.isnan(gap) else bool(stop <= gap),
                 }
             records.append(rec)
         return records

@@ -229,12 +229,14 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
 
 def _collision_tally(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Counts over :meth:`~rpf_torchrl.evaluation.Episodes.collision_account` records (with their seed)."""
-    first = [r["first_fallback"] for r in records if "first_fallback" in r]
+    last = [r["last_fallback"] for r in records if "last_fallback" in r]
     return {
         "collisions": len(records),
         "plain_outcome": {k: sum(r.get("plain_outcome") == k for r in records) for k in ("goal", "collision", "timeout")},
-        "fallback_acted": len(first),
-        "fallback_could_not_stop": sum(f["could_stop"] is False for f in first),
+        "fallback_acted": len(last),
+        "fallback_could_not_stop": sum(f["could_stop"] is False for f in last),
+        "fallback_active_at_last_decision": sum(f["active_at_last_decision"] for f in last),
+        "inside_crossing_at_last_decision": sum((r["last_decision"]["ego_gap"] or 0.0) < 0 for r in records),
         "records": records,
     }
 
@@ -306,8 +308,10 @@ def claims_report(out_dir: str | Path) -> str:
             return ""
         p = t["plain_outcome"]
         return (f" [{t['collisions']}: without the criterion {p['collision']} collided too, {p['goal']} reached "
-                f"the goal, {p['timeout']} timed out; the fallback acted in {t['fallback_acted']}, "
-                f"{t['fallback_could_not_stop']} of them too late to stop before the crossing]")
+                f"the goal, {p['timeout']} timed out; the fallback acted in {t['fallback_acted']} (its last "
+                f"stretch began too late to stop before the crossing in {t['fallback_could_not_stop']}, still "
+                f"acting at the last decision in {t['fallback_active_at_last_decision']}); the ego was inside "
+                f"the crossing at its last decision in {t['inside_crossing_at_last_decision']}]")
 
     rows = [
         ("1", "RPF learns faster and reaches a higher return than DQN",

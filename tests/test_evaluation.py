@@ -89,25 +89,27 @@ def test_cv_by_situation_splits_the_decisions_by_where_the_ego_was():
 
 def test_collision_account_tells_each_gated_collision_beside_the_plain_policy():
     nan = math.nan
-    # three episodes: 0 collides at decision 2 after a fallback at 1 (10 m/s, 3 m from the crossing: a stop
-    # at 10 m/s² needs 5 m); 1 collides with no fallback; 2 reaches the goal
-    cv = [[0.1, 0.1, 0.1], [0.3, 0.1, 0.1], [0.2, nan, 0.1]]
-    gated = _episodes(cv, [[12.0, 8.0, 9.0], [10.0, 9.0, 9.0], [6.0, nan, 9.0]])
+    # three episodes: 0 collides at decision 3; its fallback acted at 0, then from 2 on (10 m/s, 3 m before
+    # the crossing: a stop at 10 m/s² needs 5 m); 1 collides with no fallback; 2 reaches the goal
+    cv = [[0.5, 0.1, 0.1], [0.1, 0.1, 0.1], [0.3, nan, 0.1], [0.4, nan, 0.1]]
+    gated = _episodes(cv, [[12.0, 8.0, 9.0], [11.0, 9.0, 9.0], [10.0, nan, 9.0], [4.0, nan, 9.0]])
     gated.collision = np.array([True, True, False])
-    gated.length = np.array([3, 2, 3])
-    gated.fallback_TN = np.array([[False, False, False], [True, False, False], [True, False, True]])
-    gated.ego_gap_TN = np.array([[9.0, 20.0, 30.0], [3.0, 15.0, 25.0], [-1.0, nan, 20.0]])
-    plain = _episodes(cv, [[0.0] * 3] * 3)
+    gated.length = np.array([4, 2, 4])
+    gated.fallback_TN = np.array([[True, False, False], [False, False, False], [True, False, True], [True, False, True]])
+    gated.ego_gap_TN = np.array([[9.0, 20.0, 30.0], [6.0, 15.0, 25.0], [3.0, nan, 20.0], [-1.0, nan, 10.0]])
+    plain = _episodes(cv, [[0.0] * 3] * 4)
     plain.goal, plain.collision = np.array([True, False, True]), np.array([False, True, False])
     first, second = gated.collision_account(plain, fallback_decel=10.0)
     assert first["episode"] == 0 and first["plain_outcome"] == "goal"
-    assert first["decisions"] == 3 and first["fallback_decisions"] == 2
-    f = first["first_fallback"]
-    assert f["decision"] == 1 and f["decisions_to_collision"] == 1 and f["cv"] == pytest.approx(0.3)
+    assert first["decisions"] == 4 and first["fallback_decisions"] == 3
+    assert first["last_decision"] == {"ego_speed": 4.0, "ego_gap": -1.0}
+    f = first["last_fallback"]  # the stretch nearest the collision, not the first fallback decision
+    assert f["onset"] == 2 and f["decisions_to_collision"] == 1 and f["cv"] == pytest.approx(0.3)
     assert f["ego_speed"] == 10.0 and f["ego_gap"] == 3.0 and f["stopping_distance"] == pytest.approx(5.0)
-    assert f["could_stop"] is False
-    assert second == {"episode": 1, "decisions": 2, "fallback_decisions": 0, "plain_outcome": "collision"}
-    assert gated.collision_account(plain, fallback_decel=20.0)[0]["first_fallback"]["could_stop"] is True
+    assert f["could_stop"] is False and f["active_at_last_decision"] is True
+    assert second == {"episode": 1, "decisions": 2, "fallback_decisions": 0, "plain_outcome": "collision",
+                      "last_decision": {"ego_speed": 9.0, "ego_gap": 15.0}}
+    assert gated.collision_account(plain, fallback_decel=20.0)[0]["last_fallback"]["could_stop"] is True
     assert "plain_outcome" not in gated.collision_account(fallback_decel=10.0)[0]
 
 

@@ -124,12 +124,15 @@ def test_summary_tallies_the_gated_collisions_and_the_report_tells_them(sweep, t
         n = sum(round(float(per_seed[variant, seed]["collision_rate"]) * 4) for seed in ("0", "1"))
         assert t["collisions"] == len(t["records"]) == n  # one record per collision of the gated policy
         assert sum(t["plain_outcome"].values()) == n and t["fallback_acted"] <= n
+        assert t["fallback_could_not_stop"] <= t["fallback_acted"] and t["inside_crossing_at_last_decision"] <= n
         assert all(r["seed"] in (0, 1) and 0 <= r["episode"] < 4 for r in t["records"])
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     on_disk["beyond_paper"]["gated_collisions"]["gated"] = {
         "collisions": 2, "plain_outcome": {"goal": 1, "collision": 1, "timeout": 0}, "fallback_acted": 1,
-        "fallback_could_not_stop": 1, "records": []}
+        "fallback_could_not_stop": 1, "fallback_active_at_last_decision": 1, "inside_crossing_at_last_decision": 2,
+        "records": []}
     (tmp_path / "summary.json").write_text(json.dumps(on_disk))
     claim3 = claims_report(tmp_path).splitlines()[4]
-    assert ("[2: without the criterion 1 collided too, 1 reached the goal, 0 timed out; the fallback acted in 1, "
-            "1 of them too late to stop before the crossing]") in claim3
+    assert ("[2: without the criterion 1 collided too, 1 reached the goal, 0 timed out; the fallback acted in 1 "
+            "(its last stretch began too late to stop before the crossing in 1, still acting at the last decision "
+            "in 1); the ego was inside the crossing at its last decision in 2]") in claim3
