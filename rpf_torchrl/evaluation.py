@@ -65,10 +65,30 @@ class Episodes:
     #: cleared, when it decided (negative: past that edge, the stop point, inside the crossing); NaN when
     #: no such crossing or after the episode ended. Defaults to all-NaN for records made without it.
     ego_gap_TN: np.ndarray | None = None
+    #: mean over members of Q(s, a) of the recommended action (c_v's denominator); all-NaN if not recorded
+    q_mean_TN: np.ndarray | None = None
 
     def __post_init__(self):
         if self.ego_gap_TN is None:
             self.ego_gap_TN = np.full(self.cv_TN.shape, np.nan)
+        if self.q_mean_TN is None:
+            self.q_mean_TN = np.full(self.cv_TN.shape, np.nan)
+
+    def cv_tail(self, *, top: float = 1.0) -> dict[str, Any]:
+        """What makes c_v's top ``top`` % high: the median of |mean| (c_v's denominator) and of the std over
+        members (its numerator, c_v × |mean|) of the recommended action, in the top and in the rest."""
+        alive = ~np.isnan(self.cv_TN)
+        cv, mean = self.cv_TN[alive], np.abs(self.q_mean_TN[alive])
+        std = cv * mean
+        out: dict[str, Any] = {"top_pct": top}
+        is_top = cv >= np.percentile(cv, 100 - top) if cv.size else np.zeros(0, bool)
+        for name, sel in (("top", is_top), ("rest", ~is_top)):
+            out[name] = {
+                "decisions": int(sel.sum()),
+                "abs_mean_median": float(np.median(mean[sel])) if sel.any() else float("nan"),
+                "std_median": float(np.median(std[sel])) if sel.any() else float("nan"),
+            }
+        return out
 
     def cv_values(self) -> np.ndarray:
         """c_v of the recommended action at every decision of every episode."""
@@ -211,7 +231,7 @@ class TestSet:
         collision = torch.zeros(n, dtype=torch.bool)
         timeout = torch.zeros(n, dtype=torch.bool)
         length = torch.zeros(n, dtype=torch.long)
-        cvs, fallbacks, actions, ego_speeds, ego_gaps = [], [], [], [], []
+        cvs, fallbacks, actions, ego_speeds, ego_gaps, q_means = [], [], [], [], [], []
         speed_index = OBS_FEATURES.index("v_e")
         edge_index = [i for i, name in enumerate(OBS_FEATURES) if name.startswith("ps_e_")]
         cleared = env_cfg.lane_width + env_cfg.vehicle_length  # bumper this far past the near edge: rear out
@@ -223,6 +243,10 @@ class TestSet:
                 for _ in range(self.max_decisions):
                     td = actor(td)
                     cvs.append(torch.where(alive, td["action_cv"], torch.nan))
+                    mean_NA = td["action_value"].mean(-2)  # the recommended action: mean-greedy among available
+                    available_NA = td["action_mask"][..., : mean_NA.shape[-1]]
+                    recommended = mean_NA.masked_fill(~available_NA, -math.inf).argmax(-1, keepdim=True)
+                    q_means.append(torch.where(alive, mean_NA.gather(-1, recommended).squeeze(-1), torch.nan))
                     fallbacks.append(td["fallback_used"] & alive)
                     actions.append(torch.where(alive, td["action"], -1))
                     ego_speed = td["observation"][..., speed_index] * env_cfg.obs_speed_scale
@@ -259,6 +283,7 @@ class TestSet:
             action_TN=torch.stack(actions).numpy(),
             ego_speed_TN=torch.stack(ego_speeds).float().numpy(),
             ego_gap_TN=torch.stack(ego_gaps).float().numpy(),
+            q_mean_TN=torch.stack(q_means).float().numpy(),
         )
 
     def evaluate(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf,
@@ -381,6 +406,7 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
         "ood": {},
         "cv_by_ego_motion": plain.cv_by_ego_motion(),  # in distribution, policy without the criterion
         "cv_by_situation": plain.cv_by_situation(),  # the same, by where the ego was
+        "cv_tail": plain.cv_tail(),  # the same: the top 1 %'s mean and std against the rest's
         "cv_before_collision": plain.cv_before_collisions(),
         "cv_before_collision_ood": {},  # speed -> traces, policy without the criterion
     }

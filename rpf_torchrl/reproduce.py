@@ -203,6 +203,13 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
                 **{g: {k: _mean_std_defined([m[g][k] for m in situation]) for k in ("share", "cv_mean", "cv_p99", "top_share")}
                    for g in groups},
             }
+        tails = [e["cv_tail"] for e in rpf if "cv_tail" in e]
+        if tails:  # what makes c_v's top 1 % high: a small mean or a large spread (evaluations since it exists)
+            summary["beyond_paper"]["cv_chosen_tail"] = {
+                "top_pct": tails[0]["top_pct"],
+                **{g: {k: _mean_std_defined([t[g][k] for t in tails]) for k in ("abs_mean_median", "std_median")}
+                   for g in ("top", "rest")},
+            }
         accounts = {seed: e["gated_collisions"] for seed, e in evals["rpf"].items() if "gated_collisions" in e}
         if accounts:  # each in-distribution collision of a gated policy (evaluations since it exists)
             summary["beyond_paper"]["gated_collisions"] = {
@@ -369,6 +376,13 @@ def claims_report(out_dir: str | Path) -> str:
             f"where the ego was at the decisions: share of all / of c_v's top {situation['top_pct']:g}%, c_v mean / p99",
             "; ".join(f"{g} {_pm(situation[g]['share'])} / {_pm(situation[g]['top_share'])}, "
                       f"{_pm(situation[g]['cv_mean'], 3)} / {_pm(situation[g]['cv_p99'])}" for g in groups)))
+    tail = beyond.get("cv_chosen_tail")
+    if tail:
+        beyond_rows.append((
+            f"c_v's top {tail['top_pct']:g}% against the rest: median over decisions of the recommended action's "
+            "|mean Q| (c_v's denominator) / of its std over members (numerator)",
+            f"top {_pm(tail['top']['abs_mean_median'], 3)} / {_pm(tail['top']['std_median'], 3)}; rest "
+            f"{_pm(tail['rest']['abs_mean_median'], 3)} / {_pm(tail['rest']['std_median'], 3)}"))
     return (table + "\n| beyond the paper | measured here |\n|---|---|\n"
             + "".join(f"| {what} | {measured} |\n" for what, measured in beyond_rows))
 

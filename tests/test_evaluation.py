@@ -74,6 +74,29 @@ def test_test_set_records_the_ego_gap_to_the_crossing():
     assert gaps.min() >= -(env_cfg.lane_width + env_cfg.vehicle_length)  # cleared crossings are left out
 
 
+def test_test_set_records_the_recommended_actions_mean_q_and_the_tail_splits_cv():
+    from rpf_torchrl.modules import make_gated_actor
+
+    env_cfg, eval_cfg = IntersectionConfig(), EvaluationConfig(num_episodes=6)
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=3)
+    eps = TestSet(env_cfg, eval_cfg).run(net)
+    with torch.no_grad():
+        td = make_gated_actor(net, cv_safe=math.inf)(IntersectionEnv(env_cfg, batch_size=[6], seed=eval_cfg.seed).reset())
+    q_KA = td["action_value"]  # [6, K, A]
+    mean = q_KA.mean(1).gather(1, td["action"].unsqueeze(1)).squeeze(1)  # no fallback: the action is the recommended
+    np.testing.assert_allclose(eps.q_mean_TN[0], mean.numpy(), rtol=1e-6)
+    std = q_KA.std(1, correction=0).gather(1, td["action"].unsqueeze(1)).squeeze(1)
+    np.testing.assert_allclose(eps.cv_TN[0] * np.abs(eps.q_mean_TN[0]), std.numpy(), rtol=1e-5)
+    assert np.array_equal(np.isnan(eps.q_mean_TN), np.isnan(eps.cv_TN))
+    # the tail: two decisions with c_v 2 (a small mean, 0.05) and 0.1 (mean 1): the top holds the first
+    two = _episodes([[2.0, 0.1]], [[5.0, 5.0]])
+    two.q_mean_TN = np.array([[-0.05, 1.0]])
+    t = two.cv_tail(top=50)
+    assert t["top"] == {"decisions": 1, "abs_mean_median": pytest.approx(0.05), "std_median": pytest.approx(0.1)}
+    assert t["rest"] == {"decisions": 1, "abs_mean_median": pytest.approx(1.0), "std_median": pytest.approx(0.1)}
+
+
 def test_cv_by_situation_splits_the_decisions_by_where_the_ego_was():
     nan = math.nan
     # 5 decisions: standing (0.5 m/s), approaching (gap 20 m), crossing (gap -2 m), cleared (no gap) twice

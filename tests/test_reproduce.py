@@ -89,6 +89,8 @@ def test_summary_splits_cv_by_ego_motion(sweep, tmp_path):
     groups = ("standing", "approaching", "crossing", "cleared")
     assert abs(sum(where[g]["share"]["mean"] for g in groups) - 1.0) < 1e-9
     assert where["standing"]["share"] == motion["stopped"]["share"]  # the same split of the standing decisions
+    tail = s["beyond_paper"]["cv_chosen_tail"]
+    assert tail["top"]["abs_mean_median"]["mean"] > 0 and tail["rest"]["std_median"]["mean"] >= 0
 
 
 def test_claims_report_tabulates_the_five_claims_from_the_summary(sweep, tmp_path):
@@ -98,8 +100,9 @@ def test_claims_report_tabulates_the_five_claims_from_the_summary(sweep, tmp_pat
     lines = table.splitlines()
     assert lines[0].startswith("| # | the paper") and "(0.3k steps, 2 seeds)" in lines[0]
     assert [line.split(" | ")[0] for line in lines[2:7]] == ["| 1", "| 2", "| 3", "| 4", "| 5"]
-    assert lines[7] == "" and lines[8].startswith("| beyond the paper") and len(lines) == 15
+    assert lines[7] == "" and lines[8].startswith("| beyond the paper") and len(lines) == 16
     assert lines[14].startswith("| where the ego was at the decisions") and "approaching" in lines[14]
+    assert lines[15].startswith("| c_v's top 1% against the rest") and "; rest " in lines[15]
     assert "in 8 /" in lines[12]  # the suggested c_v^safe's in-distribution collisions, counted
     per_seed = {(r["variant"], r["seed"]): r for r in csv.DictReader(open(tmp_path / "per_seed.csv"))}
     n = sum(round(float(per_seed["dqn", s]["collision_rate"]) * 4) for s in ("0", "1"))
