@@ -67,12 +67,34 @@ class Episodes:
     ego_gap_TN: np.ndarray | None = None
     #: mean over members of Q(s, a) of the recommended action (c_v's denominator); all-NaN if not recorded
     q_mean_TN: np.ndarray | None = None
+    #: the reward of every decision's step; NaN after the episode ended; all-NaN if not recorded
+    reward_TN: np.ndarray | None = None
 
     def __post_init__(self):
         if self.ego_gap_TN is None:
             self.ego_gap_TN = np.full(self.cv_TN.shape, np.nan)
         if self.q_mean_TN is None:
             self.q_mean_TN = np.full(self.cv_TN.shape, np.nan)
+        if self.reward_TN is None:
+            self.reward_TN = np.full(self.cv_TN.shape, np.nan)
+
+    def value_calibration(self, gamma: float) -> dict[str, float]:
+        """The ensemble's mean Q of the recommended action at each episode's first decision against the
+        discounted return the policy then got from there (γ = ``gamma``), averaged over the episodes; and
+        the share of all decisions whose mean Q exceeds the largest return an episode can give (1: the
+        goal's reward; every other reward is ≤ 0), which only an overestimate can. A greedy policy's
+        return is at most the optimal value that Q estimates, so ``q0_mean`` well above ``return0_mean``
+        with a near-optimal policy, or any Q above 1, is overestimation."""
+        alive = ~np.isnan(self.reward_TN)
+        disc = gamma ** np.arange(self.reward_TN.shape[0])[:, None]
+        g0 = np.where(alive, self.reward_TN, 0.0) * disc
+        q = self.q_mean_TN[~np.isnan(self.cv_TN)]
+        return {
+            "gamma": float(gamma),
+            "q0_mean": float(np.mean(self.q_mean_TN[0])),
+            "return0_mean": float(g0.sum(0).mean()),
+            "share_q_above_1": float((q > 1.0).mean()) if q.size else float("nan"),
+        }
 
     def cv_tail(self, *, top: float = 1.0) -> dict[str, Any]:
         """What makes c_v's top ``top`` % high: the median of |mean| (c_v's denominator) and of the std over
@@ -231,7 +253,7 @@ class TestSet:
         collision = torch.zeros(n, dtype=torch.bool)
         timeout = torch.zeros(n, dtype=torch.bool)
         length = torch.zeros(n, dtype=torch.long)
-        cvs, fallbacks, actions, ego_speeds, ego_gaps, q_means = [], [], [], [], [], []
+        cvs, fallbacks, actions, ego_speeds, ego_gaps, q_means, rewards = [], [], [], [], [], [], []
         speed_index = OBS_FEATURES.index("v_e")
         edge_index = [i for i, name in enumerate(OBS_FEATURES) if name.startswith("ps_e_")]
         cleared = env_cfg.lane_width + env_cfg.vehicle_length  # bumper this far past the near edge: rear out
@@ -257,6 +279,7 @@ class TestSet:
                     td = env.step(td)
                     nxt = td["next"]
                     returns += nxt["reward"].squeeze(-1) * alive
+                    rewards.append(torch.where(alive, nxt["reward"].squeeze(-1), torch.nan))
                     length += alive.long()
                     ended = nxt["done"].squeeze(-1) & alive
                     goal |= ended & nxt["goal_reached"].squeeze(-1)
@@ -284,6 +307,7 @@ class TestSet:
             ego_speed_TN=torch.stack(ego_speeds).float().numpy(),
             ego_gap_TN=torch.stack(ego_gaps).float().numpy(),
             q_mean_TN=torch.stack(q_means).float().numpy(),
+            reward_TN=torch.stack(rewards).float().numpy(),
         )
 
     def evaluate(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf,
@@ -407,6 +431,7 @@ def evaluate_agent(net: EnsembleQNetwork, cfg: Config, *, cv_safe: float | None 
         "cv_by_ego_motion": plain.cv_by_ego_motion(),  # in distribution, policy without the criterion
         "cv_by_situation": plain.cv_by_situation(),  # the same, by where the ego was
         "cv_tail": plain.cv_tail(),  # the same: the top 1 %'s mean and std against the rest's
+        "value_calibration": plain.value_calibration(cfg.agent.gamma),  # Q at the start vs the return got
         "cv_before_collision": plain.cv_before_collisions(),
         "cv_before_collision_ood": {},  # speed -> traces, policy without the criterion
     }

@@ -210,6 +210,13 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
                 **{g: {k: _mean_std_defined([t[g][k] for t in tails]) for k in ("abs_mean_median", "std_median")}
                    for g in ("top", "rest")},
             }
+        calibration = {agent: [e["value_calibration"] for e in ev.values() if "value_calibration" in e]
+                       for agent, ev in evals.items()}
+        if any(calibration.values()):  # overestimation check, every method (evaluations since it exists)
+            summary["beyond_paper"]["value_calibration"] = {
+                agent: {k: _mean_std_defined([c[k] for c in cs]) for k in ("q0_mean", "return0_mean", "share_q_above_1")}
+                for agent, cs in calibration.items() if cs
+            }
         accounts = {seed: e["gated_collisions"] for seed, e in evals["rpf"].items() if "gated_collisions" in e}
         if accounts:  # each in-distribution collision of a gated policy (evaluations since it exists)
             summary["beyond_paper"]["gated_collisions"] = {
@@ -380,9 +387,16 @@ def claims_report(out_dir: str | Path) -> str:
     if tail:
         beyond_rows.append((
             f"c_v's top {tail['top_pct']:g}% against the rest: median over decisions of the recommended action's "
-            "|mean Q| (c_v's denominator) / of its std over members (numerator)",
+            "absolute mean Q (c_v's denominator) / of its std over members (numerator)",
             f"top {_pm(tail['top']['abs_mean_median'], 3)} / {_pm(tail['top']['std_median'], 3)}; rest "
             f"{_pm(tail['rest']['abs_mean_median'], 3)} / {_pm(tail['rest']['std_median'], 3)}"))
+    calibration = beyond.get("value_calibration", {})
+    if calibration:
+        beyond_rows.append((
+            "value calibration: mean Q at the first decision vs the discounted return then got; share of decisions "
+            "with mean Q above 1 (the largest possible return)",
+            "; ".join(f"{agent.upper()} {_pm(c['q0_mean'])} vs {_pm(c['return0_mean'])}, {_pm(c['share_q_above_1'])}"
+                      for agent, c in calibration.items())))
     return (table + "\n| beyond the paper | measured here |\n|---|---|\n"
             + "".join(f"| {what} | {measured} |\n" for what, measured in beyond_rows))
 

@@ -89,12 +89,26 @@ def test_test_set_records_the_recommended_actions_mean_q_and_the_tail_splits_cv(
     std = q_KA.std(1, correction=0).gather(1, td["action"].unsqueeze(1)).squeeze(1)
     np.testing.assert_allclose(eps.cv_TN[0] * np.abs(eps.q_mean_TN[0]), std.numpy(), rtol=1e-5)
     assert np.array_equal(np.isnan(eps.q_mean_TN), np.isnan(eps.cv_TN))
+    np.testing.assert_allclose(np.nansum(eps.reward_TN, 0), eps.returns, rtol=1e-5, atol=1e-6)  # rewards recorded
+    assert np.array_equal(np.isnan(eps.reward_TN), np.isnan(eps.cv_TN))
     # the tail: two decisions with c_v 2 (a small mean, 0.05) and 0.1 (mean 1): the top holds the first
     two = _episodes([[2.0, 0.1]], [[5.0, 5.0]])
     two.q_mean_TN = np.array([[-0.05, 1.0]])
     t = two.cv_tail(top=50)
     assert t["top"] == {"decisions": 1, "abs_mean_median": pytest.approx(0.05), "std_median": pytest.approx(0.1)}
     assert t["rest"] == {"decisions": 1, "abs_mean_median": pytest.approx(1.0), "std_median": pytest.approx(0.1)}
+
+
+def test_value_calibration_compares_q_at_the_start_with_the_discounted_return():
+    nan = math.nan
+    # episode 0: goal (1) at its 3rd decision, Q0 = 1.2; episode 1: collision (-1) at its 2nd, Q0 = 0.4
+    eps = _episodes([[0.1, 0.1], [0.1, 0.1], [0.1, nan]], [[5.0] * 2] * 3)
+    eps.q_mean_TN = np.array([[1.2, 0.4], [0.9, 0.2], [1.1, nan]])
+    eps.reward_TN = np.array([[0.0, -0.01], [-0.02, -1.0], [1.0, nan]])
+    c = eps.value_calibration(0.5)
+    assert c["q0_mean"] == pytest.approx(0.8)
+    assert c["return0_mean"] == pytest.approx(((-0.02 * 0.5 + 0.25) + (-0.01 - 0.5)) / 2)
+    assert c["share_q_above_1"] == pytest.approx(2 / 5) and c["gamma"] == 0.5
 
 
 def test_cv_by_situation_splits_the_decisions_by_where_the_ego_was():

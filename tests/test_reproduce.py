@@ -89,6 +89,8 @@ def test_summary_splits_cv_by_ego_motion(sweep, tmp_path):
     groups = ("standing", "approaching", "crossing", "cleared")
     assert abs(sum(where[g]["share"]["mean"] for g in groups) - 1.0) < 1e-9
     assert where["standing"]["share"] == motion["stopped"]["share"]  # the same split of the standing decisions
+    calibration = s["beyond_paper"]["value_calibration"]
+    assert set(calibration) == {"rpf", "dqn"} and 0 <= calibration["dqn"]["share_q_above_1"]["mean"] <= 1
     tail = s["beyond_paper"]["cv_chosen_tail"]
     assert tail["top"]["abs_mean_median"]["mean"] > 0 and tail["rest"]["std_median"]["mean"] >= 0
 
@@ -100,7 +102,8 @@ def test_claims_report_tabulates_the_five_claims_from_the_summary(sweep, tmp_pat
     lines = table.splitlines()
     assert lines[0].startswith("| # | the paper") and "(0.3k steps, 2 seeds)" in lines[0]
     assert [line.split(" | ")[0] for line in lines[2:7]] == ["| 1", "| 2", "| 3", "| 4", "| 5"]
-    assert lines[7] == "" and lines[8].startswith("| beyond the paper") and len(lines) == 16
+    assert lines[7] == "" and lines[8].startswith("| beyond the paper") and len(lines) == 17
+    assert lines[16].startswith("| value calibration") and "RPF " in lines[16] and "DQN " in lines[16]
     assert lines[14].startswith("| where the ego was at the decisions") and "approaching" in lines[14]
     assert lines[15].startswith("| c_v's top 1% against the rest") and "; rest " in lines[15]
     assert "in 8 /" in lines[12]  # the suggested c_v^safe's in-distribution collisions, counted
