@@ -33,6 +33,7 @@ import torch
 from rpf_torchrl.config import AgentConfig, Config, EvaluationConfig
 from rpf_torchrl.envs import ACTION_NAMES, OBS_FEATURES, IntersectionConfig, IntersectionEnv
 from rpf_torchrl.modules import EnsembleQNetwork, make_gated_actor
+from rpf_torchrl.modules.actors import _masked_argmax  # the gated actor's own choice of the recommended action
 
 
 
@@ -45,6 +46,20 @@ def decision_hz(env_cfg: IntersectionConfig) -> float:
 def max_decisions(env_cfg: IntersectionConfig) -> int:
     """An upper bound on the decisions of one episode (the timeout, plus a margin)."""
     return int(math.ceil(env_cfg.max_time * decision_hz(env_cfg))) + 8
+
+
+def _top_mask(cv: np.ndarray, top: float) -> np.ndarray:
+    """The decisions among c_v's highest ``top`` % (all False for no decisions)."""
+    return cv >= np.percentile(cv, 100 - top) if cv.size else np.zeros(0, bool)
+
+
+def _cv_group(cv: np.ndarray, sel: np.ndarray) -> dict[str, float]:
+    """A group ``sel`` of decisions: its share of all, mean and 99th percentile of its c_v (NaN if empty)."""
+    return {
+        "share": float(sel.mean()) if cv.size else float("nan"),
+        "cv_mean": float(cv[sel].mean()) if sel.any() else float("nan"),
+        "cv_p99": float(np.percentile(cv[sel], 99)) if sel.any() else float("nan"),
+    }
 
 
 @dataclass
@@ -103,7 +118,7 @@ class Episodes:
         cv, mean = self.cv_TN[alive], np.abs(self.q_mean_TN[alive])
         std = cv * mean
         out: dict[str, Any] = {"top_pct": top}
-        is_top = cv >= np.percentile(cv, 100 - top) if cv.size else np.zeros(0, bool)
+        is_top = _top_mask(cv, top)
         for name, sel in (("top", is_top), ("rest", ~is_top)):
             out[name] = {
                 "decisions": int(sel.sum()),
@@ -144,12 +159,8 @@ class Episodes:
         stopped = speed < stopped_below
         out: dict[str, Any] = {"stopped_below_mps": stopped_below}
         for name, sel in (("stopped", stopped), ("moving", ~stopped)):
-            out[name] = {
-                "share": float(sel.mean()) if cv.size else float("nan"),
-                "cv_mean": float(cv[sel].mean()) if sel.any() else float("nan"),
-                "cv_p99": float(np.percentile(cv[sel], 99)) if sel.any() else float("nan"),
-            }
-        top_share = float(stopped[cv >= np.percentile(cv, 100 - top)].mean()) if cv.size else float("nan")
+            out[name] = _cv_group(cv, sel)
+        top_share = float(stopped[_top_mask(cv, top)].mean()) if cv.size else float("nan")
         out[f"top{top:g}pct_share_stopped"] = top_share
         return out
 
@@ -168,15 +179,11 @@ class Episodes:
             "crossing": ~standing & (gap < 0),
             "cleared": ~standing & np.isnan(gap),
         }
-        is_top = cv >= np.percentile(cv, 100 - top) if cv.size else np.zeros(0, bool)
+        is_top = _top_mask(cv, top)
         out: dict[str, Any] = {"stopped_below_mps": stopped_below, "top_pct": top}
         for name, sel in groups.items():
-            out[name] = {
-                "share": float(sel.mean()) if cv.size else float("nan"),
-                "cv_mean": float(cv[sel].mean()) if sel.any() else float("nan"),
-                "cv_p99": float(np.percentile(cv[sel], 99)) if sel.any() else float("nan"),
-                "top_share": float(sel[is_top].mean()) if is_top.any() else float("nan"),
-            }
+            out[name] = {**_cv_group(cv, sel),
+                         "top_share": float(sel[is_top].mean()) if is_top.any() else float("nan")}
         return out
 
     def collision_account(self, plain: "Episodes | None" = None, *, fallback_decel: float) -> list[dict[str, Any]]:
@@ -266,9 +273,8 @@ class TestSet:
                     td = actor(td)
                     cvs.append(torch.where(alive, td["action_cv"], torch.nan))
                     mean_NA = td["action_value"].mean(-2)  # the recommended action: mean-greedy among available
-                    available_NA = td["action_mask"][..., : mean_NA.shape[-1]]
-                    recommended = mean_NA.masked_fill(~available_NA, -math.inf).argmax(-1, keepdim=True)
-                    q_means.append(torch.where(alive, mean_NA.gather(-1, recommended).squeeze(-1), torch.nan))
+                    recommended = _masked_argmax(mean_NA, td["action_mask"][..., : mean_NA.shape[-1]])
+                    q_means.append(torch.where(alive, mean_NA.gather(-1, recommended.unsqueeze(-1)).squeeze(-1), torch.nan))
                     fallbacks.append(td["fallback_used"] & alive)
                     actions.append(torch.where(alive, td["action"], -1))
                     ego_speed = td["observation"][..., speed_index] * env_cfg.obs_speed_scale

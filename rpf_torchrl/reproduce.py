@@ -210,13 +210,6 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
                 **{g: {k: _mean_std_defined([t[g][k] for t in tails]) for k in ("abs_mean_median", "std_median")}
                    for g in ("top", "rest")},
             }
-        calibration = {agent: [e["value_calibration"] for e in ev.values() if "value_calibration" in e]
-                       for agent, ev in evals.items()}
-        if any(calibration.values()):  # overestimation check, every method (evaluations since it exists)
-            summary["beyond_paper"]["value_calibration"] = {
-                agent: {k: _mean_std_defined([c[k] for c in cs]) for k in ("q0_mean", "return0_mean", "share_q_above_1")}
-                for agent, cs in calibration.items() if cs
-            }
         accounts = {seed: e["gated_collisions"] for seed, e in evals["rpf"].items() if "gated_collisions" in e}
         if accounts:  # each in-distribution collision of a gated policy (evaluations since it exists)
             summary["beyond_paper"]["gated_collisions"] = {
@@ -224,6 +217,13 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
                                           for r in a.get(policy, [])])
                 for policy in ("gated", "gated_suggested")
             }
+    calibration = {agent: [e["value_calibration"] for e in ev.values() if "value_calibration" in e]
+                   for agent, ev in evals.items()}
+    if any(calibration.values()):  # overestimation check, every method (evaluations since it exists)
+        summary["beyond_paper"]["value_calibration"] = {
+            agent: {k: _mean_std_defined([c[k] for c in cs]) for k in ("q0_mean", "return0_mean", "share_q_above_1")}
+            for agent, cs in calibration.items() if cs
+        }
     # strict JSON (no NaN/Infinity), so that any JSON reader takes it: undefined values are null
     (out_dir / "summary.json").write_text(json.dumps(_finite_or_null(summary), indent=2, allow_nan=False))
     with open(out_dir / "per_seed.csv", "w", newline="") as f:
