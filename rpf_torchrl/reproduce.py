@@ -14,7 +14,8 @@
 ``summary.json``::
 
     {"scale": {"steps": N, "seeds": S},
-     "in_distribution": {"rpf"|"rpf_gated"|"dqn": {"success_rate"|"collision_rate"|"return": {"mean", "std"}}},
+     "in_distribution": {"rpf"|"rpf_gated"|"dqn": {
+         "success_rate"|"collision_rate"|"timeout_rate"|"return"|"fallback_rate": {"mean", "std"}}},
      "cv_chosen": {"mean": x, "p99": x},
      "ood": {"rpf"|"rpf_gated"|"dqn": {"10": {"collision_rate": x, "fallback_rate": x}, ..., "20": {...}}},
      "beyond_paper": {...}}
@@ -155,7 +156,8 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
         if not ind:
             continue
         summary["in_distribution"][variant] = {
-            k: _mean_std([m[k] for m in ind]) for k in ("success_rate", "collision_rate", "return", "fallback_rate")
+            k: _mean_std([m[k] for m in ind])
+            for k in ("success_rate", "collision_rate", "timeout_rate", "return", "fallback_rate")
         }
         speeds = list(next(iter(seeds.values()))["ood"])
         summary["ood"][variant] = {
@@ -333,7 +335,8 @@ def claims_report(out_dir: str | Path) -> str:
          f"return over the evaluations from {_steps_text(steps / 2)} on: RPF {late_return('rpf')}, DQN "
          f"{late_return('dqn')}. Final: return {_pm(ind['rpf']['return'])} vs {_pm(ind['dqn']['return'])}, success "
          f"{_pm(ind['rpf']['success_rate'])} vs {_pm(ind['dqn']['success_rate'])}, collisions "
-         f"{_pm(ind['rpf']['collision_rate'], 3)} vs {_pm(ind['dqn']['collision_rate'], 3)}"),
+         f"{_pm(ind['rpf']['collision_rate'], 3)} vs {_pm(ind['dqn']['collision_rate'], 3)}, time-outs "
+         f"{_pm(ind['rpf'].get('timeout_rate'))} vs {_pm(ind['dqn'].get('timeout_rate'))}"),
         ("2", "c_v of the chosen action settles near 0.04, 99th percentile near 0.15",
          f"mean {summary['cv_chosen']['mean']:.3f}, p99 {summary['cv_chosen']['p99']:.2f} (per seed "
          + ", ".join(f"{float(r['cv_mean']):.3f} / {float(r['cv_p99']):.2f}" for r in rpf_cv) + ")"

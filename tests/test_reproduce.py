@@ -5,6 +5,7 @@ import json
 import shutil
 import warnings
 
+import numpy as np
 import pytest
 
 from rpf_torchrl.config import compose
@@ -32,7 +33,7 @@ def test_summary_has_the_documented_shape(sweep, tmp_path):
     s = summarize(sweep, tmp_path)
     assert s["scale"] == {"steps": 300, "seeds": 2, "seeds_per_agent": {"rpf": [0, 1], "dqn": [0, 1]}}
     for variant in ("rpf", "rpf_gated", "dqn"):
-        for k in ("success_rate", "collision_rate", "return"):
+        for k in ("success_rate", "collision_rate", "timeout_rate", "return"):
             assert set(s["in_distribution"][variant][k]) == {"mean", "std"}
         assert set(s["ood"][variant]) == {"10", "20"}
         assert set(s["ood"][variant]["20"]) >= {"collision_rate", "fallback_rate"}
@@ -111,6 +112,8 @@ def test_claims_report_tabulates_the_five_claims_from_the_summary(sweep, tmp_pat
     n = sum(round(float(per_seed["dqn", s]["collision_rate"]) * 4) for s in ("0", "1"))
     assert f"DQN {n} in 8" in lines[4]  # 2 seeds x 4 test episodes, counted from per_seed.csv
     assert "10 m/s" in lines[6] and "20 m/s" in lines[6]
+    timeouts = [float(per_seed["rpf", s]["timeout_rate"]) for s in ("0", "1")]
+    assert f"time-outs {np.mean(timeouts):.2f} ± {np.std(timeouts):.2f} vs" in lines[2]  # from per_seed.csv
     (tmp_path / "metrics_dqn_seed1.csv").unlink()
     with pytest.raises(FileNotFoundError, match="metrics_dqn_seed1.csv"):
         claims_report(tmp_path)
