@@ -1,6 +1,7 @@
 """Value calibration of every agent under a folder (its ``*/agent.pt`` at any depth) or of agent files named
 directly: the ensemble's mean Q of the chosen action at each fixed test episode's first decision against
-the discounted return the policy then got (:meth:`rpf_torchrl.evaluation.Episodes.value_calibration`), and the test time-out rate.
+the discounted return the policy then got (:meth:`rpf_torchrl.evaluation.Episodes.value_calibration`), and
+the test time-out rate.
 
     OMP_NUM_THREADS=1 python outputs/paper_sweep/calibration.py /work/runs/paper_snap/1100000
     OMP_NUM_THREADS=1 python outputs/paper_sweep/calibration.py outputs/paper/agents/rpf.pt
