@@ -25,7 +25,7 @@ import math
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -248,8 +248,16 @@ class TestSet:
         self.eval_cfg = eval_cfg
         self.max_decisions = max_decisions(env_cfg)
 
-    def run(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf, ood_speed: float | None = None) -> Episodes:
-        """Play every test episode once with the (gated) mean-greedy policy of ``net``."""
+    def run(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf, ood_speed: float | None = None,
+            action_hook: Callable[[Any], torch.Tensor] | None = None) -> Episodes:
+        """Play every test episode once with the (gated) mean-greedy policy of ``net``.
+
+        ``action_hook``, if given, probes the policy: each decision it is called with the actor's output
+        (a TensorDict with ``observation``, ``action_mask``, ``action``, ``action_value``, ``action_cv``,
+        ``fallback_used``) and the actions it returns (shape ``[num_episodes]``) are the ones played and
+        recorded; the recorded c_v, Q and fallback use stay the policy's. The environment
+        raises on an action its mask forbids.
+        """
         env_cfg = self.env_cfg if ood_speed is None else replace(self.env_cfg, ood_speed=float(ood_speed))
         n = self.eval_cfg.num_episodes
         env = IntersectionEnv(env_cfg, batch_size=[n], seed=self.eval_cfg.seed)
@@ -271,6 +279,8 @@ class TestSet:
                 td = env.reset()
                 for _ in range(self.max_decisions):
                     td = actor(td)
+                    if action_hook is not None:
+                        td["action"] = action_hook(td)
                     cvs.append(torch.where(alive, td["action_cv"], torch.nan))
                     mean_NA = td["action_value"].mean(-2)  # the recommended action: mean-greedy among available
                     recommended = _masked_argmax(mean_NA, td["action_mask"][..., : mean_NA.shape[-1]])

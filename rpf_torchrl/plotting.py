@@ -63,8 +63,13 @@ Sweep = dict[str, dict[int, Run]]
 # ---------------------------------------------------------------------------------------------- loading
 
 
-def _read_metrics(path: Path) -> dict[str, np.ndarray]:
-    """``metrics.csv`` as ``{column: float array}``, sorted by step, one row per step (the last one wins)."""
+def read_step_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """A run's ``metrics.csv`` or ``train_log.csv`` as ``{column: float array}``, sorted by step, one row per
+    step (the last one wins: a resumed run may log a step twice); empty cells are NaN.
+
+    Raises ``ValueError`` for a file that is not such a CSV (no ``step`` column, a step that is not a number,
+    rows longer than the header).
+    """
     try:
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
@@ -127,7 +132,7 @@ def load_sweep(folder: str | os.PathLike, *, min_step: int | None = None) -> Swe
             continue
         agent, seed = m["agent"], int(m["seed"])
         try:
-            metrics = _read_metrics(mpath)
+            metrics = read_step_csv(mpath)
         except (OSError, ValueError) as e:
             skip(f"{mpath}: broken ({e})")
             continue

@@ -202,3 +202,35 @@ def test_an_agent_file_cannot_run_code(tmp_path):
     with pytest.raises(AgentFileError):
         agent_step(tmp_path)
     assert not marker.exists()
+
+
+def test_an_action_hook_replaces_the_played_actions_and_an_identity_hook_changes_nothing():
+    ts = TestSet(IntersectionConfig(), EvaluationConfig(num_episodes=6))
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=3)
+    plain = ts.run(net)
+    same = ts.run(net, action_hook=lambda td: td["action"])
+    for name in ("returns", "length", "action_TN", "cv_TN", "ego_speed_TN"):
+        np.testing.assert_array_equal(getattr(same, name), getattr(plain, name))
+    seen = []
+
+    def take_way(td):
+        seen.append(td["action"].clone())
+        return torch.zeros_like(td["action"])
+
+    forced = ts.run(net, action_hook=take_way)
+    played = forced.action_TN[forced.action_TN >= 0]
+    assert (played == 0).all() and played.size > 0
+    assert len(seen) == forced.length.max()
+    assert (plain.action_TN[plain.action_TN >= 0] != 0).any()  # so the hook did change the play
+
+
+def test_an_action_hook_playing_a_masked_action_raises():
+    ts = TestSet(IntersectionConfig(), EvaluationConfig(num_episodes=6))
+
+    def masked(td):  # the first forbidden action (a car that is not there to follow) where there is one
+        forbidden = ~td["action_mask"][..., :-1]
+        return torch.where(forbidden.any(-1), forbidden.float().argmax(-1), td["action"])
+
+    with pytest.raises(ValueError, match="mask|action"):
+        ts.run(EnsembleQNetwork(num_members=3), action_hook=masked)

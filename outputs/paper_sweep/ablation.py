@@ -9,7 +9,6 @@ the seeds every group has) and ``<out>/timeouts.png`` (the test time-out rate ag
         "RPF=/work/runs/paper_sweep/rpf_seeds0-1-2-3-4" "DQN=/work/runs/paper_sweep/dqn_seeds0-1-2-3-4" \\
         "RPF, egreedy=/work/runs/ablation/rpf_egreedy_seeds0-1-2" "RPF, torch init=/work/runs/ablation/rpf_torch_init_seeds0-1-2"
 """
-import csv
 import sys
 from pathlib import Path
 
@@ -19,7 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from rpf_torchrl.plotting import load_sweep, seed_matrix  # noqa: E402
+from rpf_torchrl.plotting import load_sweep, read_step_csv, seed_matrix  # noqa: E402
 
 STEPS = (500_000, 750_000, 1_000_000)
 TRAIN_WINDOW = (800_000, 1_000_000)  # training episodes' time-out share, over steps in (lo, hi]
@@ -32,11 +31,11 @@ def pm(x):
 
 def train_timeouts(run_dir, lo, hi):
     """Mean over the log rows with step in (lo, hi] of 1 - success - collision of the training episodes."""
-    with open(Path(run_dir) / "train_log.csv", newline="") as f:
-        rows = [r for r in csv.DictReader(f) if lo < int(r["step"]) <= hi and r["train/success_rate"] not in ("", "nan")]
-    if not rows or int(rows[-1]["step"]) < hi:
+    log = read_step_csv(Path(run_dir) / "train_log.csv")
+    keep = (log["step"] > lo) & (log["step"] <= hi) & np.isfinite(log["train/success_rate"])
+    if not keep.any() or log["step"][keep][-1] < hi:
         return np.nan
-    return float(np.mean([1 - float(r["train/success_rate"]) - float(r["train/collision_rate"]) for r in rows]))
+    return float(np.mean(1 - log["train/success_rate"][keep] - log["train/collision_rate"][keep]))
 
 
 out = Path(sys.argv[1])

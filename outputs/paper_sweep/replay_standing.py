@@ -1,5 +1,6 @@
 """What the replay memory of each run's latest checkpoint holds: the share of transitions from standing to
 standing (the ego below 1 m/s before and after the decision), their mean reward, and the actions taken there.
+The observation's speed scale is the run's own (from the ``agent.pt`` beside its checkpoint).
 
     OMP_NUM_THREADS=1 python outputs/paper_sweep/replay_standing.py /work/runs/paper_sweep
 """
@@ -10,13 +11,13 @@ import torch
 from tensordict import TensorDict
 
 from rpf_torchrl.envs.intersection import ACTION_NAMES, N_ACTIONS, OBS_FEATURES
-from rpf_torchrl.envs.config import IntersectionConfig
+from rpf_torchrl.evaluation import load_agent
 
 SPEED = OBS_FEATURES.index("v_e")
-scale = IntersectionConfig().obs_speed_scale
 torch.set_num_threads(1)
 for latest in sorted(Path(sys.argv[1]).rglob("checkpoint/LATEST")):
     step = latest.read_text().strip()
+    scale = load_agent(latest.parent.parent / "agent.pt")[1].env.obs_speed_scale
     td = TensorDict.load_memmap(latest.parent / step / "replay" / "storage")
     standing = (td["observation"][:, SPEED] * scale < 1.0) & (td["next", "observation"][:, SPEED] * scale < 1.0)
     actions = torch.bincount(td["action"][standing], minlength=N_ACTIONS)[:N_ACTIONS]

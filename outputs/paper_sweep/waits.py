@@ -12,13 +12,11 @@ For every RPF ``agent.pt`` under the folder (any depth), on the fixed 100 test e
   a uniformly random legal one, seeded), and taking way for the rest of the episode once the ego has stood
   for 10 decisions in a row.
 
-The probes wrap the evaluation's actor factory (``rpf_torchrl.evaluation.make_gated_actor``) for the
-duration of one run; nothing else changes.
+The probes are ``TestSet.run``'s ``action_hook``: they replace the played actions; nothing else changes.
 
     OMP_NUM_THREADS=1 python outputs/paper_sweep/waits.py /work/runs/paper_snap/1200000
 """
 import collections
-import contextlib
 import sys
 from pathlib import Path
 
@@ -32,48 +30,28 @@ STANDING = 1.0  # m/s
 SPEED = OBS_FEATURES.index("v_e")
 
 
-@contextlib.contextmanager
-def probe(change):
-    """Within the block, every actor the evaluation builds has ``change(td)`` applied after it."""
-    original = ev.make_gated_actor
-
-    def wrapped(net, **kwargs):
-        actor, state = original(net, **kwargs), {}
-
-        def act(td):
-            td = actor(td)
-            td["action"] = change(td, state)
-            return td
-
-        return act
-
-    ev.make_gated_actor = wrapped
-    try:
-        yield
-    finally:
-        ev.make_gated_actor = original
-
-
 def random_actions(eps, seed=123):
     g = torch.Generator().manual_seed(seed)
 
-    def change(td, state):
+    def hook(td):
         legal = td["action_mask"][..., :N_ACTIONS].float()
         rnd = torch.multinomial(legal, 1, generator=g).squeeze(-1)
         return torch.where(torch.rand(legal.shape[0], generator=g) < eps, rnd, td["action"])
 
-    return change
+    return hook
 
 
 def take_way_after(n, speed_scale):
-    def change(td, state):
+    state = {}
+
+    def hook(td):
         standing = td["observation"][..., SPEED] * speed_scale < STANDING
         count = state.get("count", torch.zeros_like(td["action"]))
         state["count"] = torch.where(standing, count + 1, torch.zeros_like(count))
         state["go"] = state.get("go", torch.zeros_like(standing)) | (state["count"] >= n)
         return torch.where(state["go"], torch.zeros_like(td["action"]), td["action"])
 
-    return change
+    return hook
 
 
 def rates(e):
@@ -101,7 +79,6 @@ for path in sorted(p for p in Path(sys.argv[1]).rglob("agent.pt") if "rpf" in p.
         if sel.any():
             print(f"  {name:25s} decisions {int(sel.sum()):5d}, c_v mean {np.nanmean(e.cv_TN[sel]):.3f}, "
                   f"mean Q {np.nanmean(e.q_mean_TN[sel]):.3f}")
-    with probe(random_actions(0.05)):
-        print(f"  5% random actions:        {rates(ts.run(net))}")
-    with probe(take_way_after(10, cfg.env.obs_speed_scale)):
-        print(f"  take way after 10 standing: {rates(ts.run(net))}", flush=True)
+    print(f"  5% random actions:        {rates(ts.run(net, action_hook=random_actions(0.05)))}")
+    print(f"  take way after 10 standing: {rates(ts.run(net, action_hook=take_way_after(10, cfg.env.obs_speed_scale)))}",
+          flush=True)

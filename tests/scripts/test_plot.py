@@ -207,3 +207,13 @@ def test_a_broken_metrics_csv_is_named_with_the_reason(tmp_path, content, reason
 def test_a_min_step_above_every_run_says_so(sweep_dir):
     with pytest.warns(UserWarning), pytest.raises(ValueError, match=r"no usable runs .* at step 200000 < 999999"):
         load_sweep(sweep_dir, min_step=999_999)
+
+
+def test_read_step_csv_reads_a_train_log_keeping_the_last_row_of_each_step(tmp_path):
+    path = tmp_path / "train_log.csv"
+    path.write_text("step,train/success_rate,time/steps_per_second\n"
+                    "2000,0.5,100\n1000,,90\n2000,0.75,110\n")  # a resumed run re-logged step 2000
+    log = plotting.read_step_csv(path)
+    np.testing.assert_array_equal(log["step"], [1000, 2000])
+    assert math.isnan(log["train/success_rate"][0]) and log["train/success_rate"][1] == 0.75
+    np.testing.assert_array_equal(log["time/steps_per_second"], [90, 110])
