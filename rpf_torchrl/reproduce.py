@@ -404,4 +404,55 @@ def claims_report(out_dir: str | Path) -> str:
             + "".join(f"| {what} | {measured} |\n" for what, measured in beyond_rows))
 
 
-__all__ = ["VARIANTS", "agent_step", "claims_report", "evaluate_runs", "find_runs", "summarize"]
+VARIANT_LABELS = {"rpf": "RPF, no criterion", "rpf_gated": "RPF, c_v^safe = 0.2",
+                  "rpf_gated_suggested": "RPF, suggested c_v^safe", "dqn": "DQN"}
+
+
+def results_tables(out_dir: str | Path) -> str:
+    """The in-distribution and out-of-distribution results of a summarised sweep as two Markdown tables
+    (the README's), from ``summary.json`` and ``per_seed.csv`` in ``out_dir``.
+
+    In distribution, one row per variant (:data:`VARIANTS` present): success, collisions (mean ± std over
+    the seeds, and the count over all test episodes), time-outs, return and the share of episodes with the
+    fallback a_safe. Out of distribution, one column per set speed and the sum: each variant's collision
+    rate, then the a_safe share of the gated variants (averaged over the seeds).
+
+    Raises ``FileNotFoundError`` naming a missing file.
+    """
+    out_dir = Path(out_dir)
+    summary = json.loads((out_dir / "summary.json").read_text())
+    with open(out_dir / "per_seed.csv") as f:
+        per_seed: dict[str, list[dict[str, str]]] = {}
+        for row in csv.DictReader(f):
+            per_seed.setdefault(row["variant"], []).append(row)
+    ind, ood = summary["in_distribution"], summary["ood"]
+    scale = f"{_steps_text(summary['scale']['steps'])} steps, {summary['scale']['seeds']} seeds"
+    lines = [f"| in distribution ({scale}; the fixed test episodes) | success | collisions | time-outs | return "
+             "| episodes with a_safe |", "|---|---|---|---|---|---|"]
+    for variant in VARIANTS:
+        if variant not in ind:
+            continue
+        m, rows = ind[variant], per_seed.get(variant, [])
+        count = ""
+        if rows and all(r.get("episodes") for r in rows):
+            n = sum(round(float(r["collision_rate"]) * int(r["episodes"])) for r in rows)
+            count = f" ({n} in {sum(int(r['episodes']) for r in rows)})"
+        lines.append(f"| {VARIANT_LABELS[variant]} | {_pm(m['success_rate'])} | {_pm(m['collision_rate'], 3)}{count} | "
+                     f"{_pm(m.get('timeout_rate'))} | {_pm(m['return'])} | {_pm(m.get('fallback_rate'))} |")
+    speeds = list(next((v for v in ood.values() if v), {}))
+    if speeds:
+        lines += ["", f"| out of distribution: set speed [m/s] ({scale}) | " + " | ".join(speeds) + " | sum |",
+                  "|---" * (len(speeds) + 2) + "|"]
+        rows = [("collisions", "collision_rate", v) for v in VARIANTS] + [
+            ("episodes with a_safe", "fallback_rate", v) for v in ("rpf_gated", "rpf_gated_suggested")]
+        for what, key, variant in rows:
+            if variant in ood:
+                values = [ood[variant][v][key] for v in speeds]
+                total = f"{sum(values):.2f}" if key == "collision_rate" else ""
+                lines.append(f"| {what}, {VARIANT_LABELS[variant]} | " + " | ".join(f"{x:.2f}" for x in values)
+                             + f" | {total} |")
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["VARIANTS", "VARIANT_LABELS", "agent_step", "claims_report", "evaluate_runs", "find_runs", "results_tables",
+           "summarize"]

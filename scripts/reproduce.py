@@ -3,7 +3,7 @@
     python scripts/reproduce.py train --sweep-dir outputs/paper_runs [--steps 1000000] [--jobs 2] [overrides...]
     python scripts/reproduce.py evaluate --sweep-dir outputs/paper_runs [--min-step N]
     python scripts/reproduce.py summarize --sweep-dir outputs/paper_runs --out outputs/paper [--min-step N]
-    python scripts/reproduce.py report --out outputs/paper     # the paper's claims beside the figures (claims.md)
+    python scripts/reproduce.py report --out outputs/paper     # the paper's claims beside the figures, and the results tables (claims.md)
 
 `train` runs `scripts/train.py -m experiment=paper training.seeds=[0,1,2,3,4] agent=rpf,dqn` with the
 joblib launcher: one population of the 5 seeds per agent, the two side by side (`--separate`: one job
@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from rpf_torchrl.evaluation import AgentFileError
-from rpf_torchrl.reproduce import claims_report, evaluate_runs, summarize
+from rpf_torchrl.reproduce import claims_report, evaluate_runs, results_tables, summarize
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -55,7 +55,7 @@ def main(argv=None):
             evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step, force=a.force)
         elif a.stage == "report":
             try:
-                table = claims_report(a.out)
+                table = claims_report(a.out) + "\n" + results_tables(a.out)
             except (FileNotFoundError, ValueError) as e:  # a missing or partial summary: one line naming it
                 raise SystemExit(f"error: {e}") from None
             (Path(a.out) / "claims.md").write_text(table)

@@ -10,7 +10,7 @@ import pytest
 
 from rpf_torchrl.config import compose
 from rpf_torchrl.plotting import load_sweep
-from rpf_torchrl.reproduce import claims_report, evaluate_runs, find_runs, summarize
+from rpf_torchrl.reproduce import claims_report, evaluate_runs, find_runs, results_tables, summarize
 from rpf_torchrl.train import train
 
 TINY = ["training=debug", "training.total_steps=300", "evaluation.interval=300", "evaluation.num_episodes=4",
@@ -145,3 +145,24 @@ def test_summary_tallies_the_gated_collisions_and_the_report_tells_them(sweep, t
     assert ("[2: without the criterion 1 collided too, 1 reached the goal, 0 timed out; the fallback acted in 1 "
             "(its last stretch began too late to stop before the crossing in 1, still acting at the last decision "
             "in 1); the ego was inside the crossing at its last decision in 2]") in claim3
+
+
+def test_results_tables_give_each_variant_in_and_out_of_distribution(sweep, tmp_path):
+    evaluate_runs(sweep)
+    s = summarize(sweep, tmp_path)
+    lines = results_tables(tmp_path).splitlines()
+    assert lines[0].startswith("| in distribution (0.3k steps, 2 seeds;") and len(lines) == 6 + 1 + 2 + 6
+    assert [line.split(" | ")[0] for line in lines[2:6]] == [
+        "| RPF, no criterion", "| RPF, c_v^safe = 0.2", "| RPF, suggested c_v^safe", "| DQN"]
+    per_seed = {(r["variant"], r["seed"]): r for r in csv.DictReader(open(tmp_path / "per_seed.csv"))}
+    dqn = [float(per_seed["dqn", seed]["collision_rate"]) for seed in ("0", "1")]
+    assert f"| {np.mean(dqn):.3f} ± {np.std(dqn):.3f} ({round(sum(dqn) * 4)} in 8) |" in lines[5]
+    timeouts = [float(per_seed["rpf", seed]["timeout_rate"]) for seed in ("0", "1")]
+    assert lines[2].split(" | ")[3] == f"{np.mean(timeouts):.2f} ± {np.std(timeouts):.2f}"
+    assert lines[7].endswith("| 10 | 20 | sum |") and lines[9].startswith("| collisions, RPF, no criterion |")
+    rpf = [s["ood"]["rpf"][v]["collision_rate"] for v in ("10", "20")]
+    assert lines[9] == "| collisions, RPF, no criterion | " + " | ".join(f"{x:.2f}" for x in rpf) + f" | {sum(rpf):.2f} |"
+    assert lines[13].startswith("| episodes with a_safe, RPF, c_v^safe = 0.2 |") and lines[13].endswith("|  |")
+    (tmp_path / "per_seed.csv").unlink()
+    with pytest.raises(FileNotFoundError, match="per_seed.csv"):
+        results_tables(tmp_path)

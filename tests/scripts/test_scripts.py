@@ -209,8 +209,9 @@ def test_reproduce_report_writes_claims_md_or_names_the_missing_file(tmp_path, c
         shutil.copy(shipped / name, tmp_path / name)
     _script("reproduce").main(["report", "--out", str(tmp_path)])
     table = (tmp_path / "claims.md").read_text()
-    assert table == capsys.readouterr().out and table.count("\n") == 14
+    assert table == capsys.readouterr().out
     assert "RPF learns faster" in table and "fallback use grows" in table
+    assert "\n| in distribution (" in table and "\n| out of distribution: set speed" in table  # results_tables
 
 
 def test_reproduce_train_runs_one_population_per_agent(tmp_path):
