@@ -3,7 +3,8 @@
 Each group is ``label=folder``: every ``<agent>_seed<s>/metrics.csv`` below the folder (one agent per
 folder; its evaluations on the fixed 100 test episodes every 50k steps) and the ``train_log.csv`` beside it.
 Writes ``<out>/ablation.md`` (a table at the given steps, mean ± std over the seeds the group has, and over
-the seeds every group has) and ``<out>/timeouts.png`` (the test time-out rate against the training step).
+the seeds every group has: test time-outs, success, return, training episodes timed out, c_v of the chosen
+action) and ``<out>/timeouts.png`` (the test time-out rate against the training step).
 
     OMP_NUM_THREADS=1 python outputs/paper_sweep/ablation.py outputs/paper_sweep/ablation \\
         "RPF=/work/runs/paper_sweep/rpf_seeds0-1-2-3-4" "DQN=/work/runs/paper_sweep/dqn_seeds0-1-2-3-4" \\
@@ -24,9 +25,9 @@ STEPS = (500_000, 750_000, 1_000_000)
 TRAIN_WINDOW = (800_000, 1_000_000)  # training episodes' time-out share, over steps in (lo, hi]
 
 
-def pm(x):
+def pm(x, digits=2):
     x = np.asarray(x, dtype=float)
-    return "—" if x.size == 0 else f"{x.mean():.2f} ± {x.std():.2f}"
+    return "—" if x.size == 0 else f"{x.mean():.{digits}f} ± {x.std():.{digits}f}"
 
 
 def train_timeouts(run_dir, lo, hi):
@@ -39,17 +40,19 @@ def train_timeouts(run_dir, lo, hi):
 
 
 out = Path(sys.argv[1])
-groups = {}
+groups, agents = {}, {}
 for arg in sys.argv[2:]:
     label, folder = arg.split("=", 1)
     sweep = load_sweep(folder)
     (agent, runs), = sweep.items()  # one agent per folder
     groups[label] = runs
+    agents[label] = agent
 common = sorted(set.intersection(*(set(runs) for runs in groups.values())))
 lines = ["| group | seeds | " + " | ".join(f"test time-outs at {s // 1000}k" for s in STEPS)
          + f" | test success at {STEPS[-1] // 1000}k | test return at {STEPS[-1] // 1000}k | training episodes "
-         f"timed out, {TRAIN_WINDOW[0] // 1000}k–{TRAIN_WINDOW[1] // 1000}k |",
-         "|---" * (5 + len(STEPS)) + "|"]
+         f"timed out, {TRAIN_WINDOW[0] // 1000}k–{TRAIN_WINDOW[1] // 1000}k | c_v of the chosen action at "
+         f"{STEPS[-1] // 1000}k: mean / p99 |",
+         "|---" * (6 + len(STEPS)) + "|"]
 for label, runs in groups.items():
     for seeds in [sorted(runs)] + ([common] if sorted(runs) != common else []):
         sub = {s: runs[s] for s in seeds}
@@ -60,6 +63,9 @@ for label, runs in groups.items():
             cells.append(pm(values[:, steps == STEPS[-1]].ravel()) if STEPS[-1] in steps else "—")
         tt = [train_timeouts(r["path"], *TRAIN_WINDOW) for r in sub.values()]
         cells.append(pm(tt) if all(np.isfinite(tt)) else "—")
+        cv = [seed_matrix(sub, c) for c in ("eval/cv_mean", "eval/cv_p99")]
+        cells.append("—" if agents[label] == "dqn" or STEPS[-1] not in cv[0][0] else  # DQN: one member, no c_v
+                     " / ".join(pm(v[:, st == STEPS[-1]].ravel(), d) for (st, v), d in zip(cv, (3, 2))))
         lines.append(f"| {label} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |")
 out.mkdir(parents=True, exist_ok=True)
 (out / "ablation.md").write_text("\n".join(lines) + "\n")
