@@ -267,6 +267,23 @@ def _pm(d: dict[str, Any] | None, digits: int = 2) -> str:
     return f"{d['mean']:.{digits}f} ± {d['std']:.{digits}f}"
 
 
+def _read_per_seed(out_dir: Path) -> dict[str, list[dict[str, str]]]:
+    """``per_seed.csv`` of a summarised sweep, its rows grouped by variant."""
+    per_seed: dict[str, list[dict[str, str]]] = {}
+    with open(out_dir / "per_seed.csv") as f:
+        for row in csv.DictReader(f):
+            per_seed.setdefault(row["variant"], []).append(row)
+    return per_seed
+
+
+def _collision_count(rows: list[dict[str, str]]) -> str | None:
+    """``"<collisions> in <episodes>"`` over a variant's per-seed rows, or ``None`` without episode counts."""
+    if not rows or not all(r.get("episodes") for r in rows):
+        return None
+    n = sum(round(float(r["collision_rate"]) * int(r["episodes"])) for r in rows)
+    return f"{n} in {sum(int(r['episodes']) for r in rows)}"
+
+
 def claims_report(out_dir: str | Path) -> str:
     """The paper's five claims (Sect. IV) beside what a summarised sweep measured, as a Markdown table,
     then a second one of the figures beyond the paper (AUCs of c_v, the suggested c_v^safe against 0.2),
@@ -280,10 +297,7 @@ def claims_report(out_dir: str | Path) -> str:
     seeds = summary["scale"]["seeds_per_agent"]
     if not {"rpf", "dqn"} <= set(seeds):
         raise ValueError(f"{out_dir / 'summary.json'} holds {sorted(seeds)}: the claims need rpf and dqn")
-    with open(out_dir / "per_seed.csv") as f:
-        per_seed: dict[str, list[dict[str, str]]] = {}
-        for row in csv.DictReader(f):
-            per_seed.setdefault(row["variant"], []).append(row)
+    per_seed = _read_per_seed(out_dir)
     curves = {}
     for agent in ("rpf", "dqn"):
         for seed in seeds[agent]:
@@ -302,11 +316,7 @@ def claims_report(out_dir: str | Path) -> str:
         return _pm(_mean_std(means))
 
     def collisions(variant: str) -> str:
-        rows = per_seed.get(variant, [])
-        if not rows or not all(r.get("episodes") for r in rows):
-            return "n/a"
-        n = sum(round(float(r["collision_rate"]) * int(r["episodes"])) for r in rows)
-        return f"{n} in {sum(int(r['episodes']) for r in rows)}"
+        return _collision_count(per_seed.get(variant, [])) or "n/a"
 
     def ood_sum(variant: str) -> float:
         return sum(v["collision_rate"] for v in ood.get(variant, {}).values())
@@ -421,10 +431,7 @@ def results_tables(out_dir: str | Path) -> str:
     """
     out_dir = Path(out_dir)
     summary = json.loads((out_dir / "summary.json").read_text())
-    with open(out_dir / "per_seed.csv") as f:
-        per_seed: dict[str, list[dict[str, str]]] = {}
-        for row in csv.DictReader(f):
-            per_seed.setdefault(row["variant"], []).append(row)
+    per_seed = _read_per_seed(out_dir)
     ind, ood = summary["in_distribution"], summary["ood"]
     scale = f"{_steps_text(summary['scale']['steps'])} steps, {summary['scale']['seeds']} seeds"
     lines = [f"| in distribution ({scale}; the fixed test episodes) | success | collisions | time-outs | return "
@@ -432,20 +439,17 @@ def results_tables(out_dir: str | Path) -> str:
     for variant in VARIANTS:
         if variant not in ind:
             continue
-        m, rows = ind[variant], per_seed.get(variant, [])
-        count = ""
-        if rows and all(r.get("episodes") for r in rows):
-            n = sum(round(float(r["collision_rate"]) * int(r["episodes"])) for r in rows)
-            count = f" ({n} in {sum(int(r['episodes']) for r in rows)})"
+        m, tally = ind[variant], _collision_count(per_seed.get(variant, []))
+        count = f" ({tally})" if tally else ""
         lines.append(f"| {VARIANT_LABELS[variant]} | {_pm(m['success_rate'])} | {_pm(m['collision_rate'], 3)}{count} | "
                      f"{_pm(m.get('timeout_rate'))} | {_pm(m['return'])} | {_pm(m.get('fallback_rate'))} |")
     speeds = list(next((v for v in ood.values() if v), {}))
     if speeds:
         lines += ["", f"| out of distribution: set speed [m/s] ({scale}) | " + " | ".join(speeds) + " | sum |",
                   "|---" * (len(speeds) + 2) + "|"]
-        rows = [("collisions", "collision_rate", v) for v in VARIANTS] + [
+        table_rows = [("collisions", "collision_rate", v) for v in VARIANTS] + [
             ("episodes with a_safe", "fallback_rate", v) for v in ("rpf_gated", "rpf_gated_suggested")]
-        for what, key, variant in rows:
+        for what, key, variant in table_rows:
             if variant in ood:
                 values = [ood[variant][v][key] for v in speeds]
                 total = f"{sum(values):.2f}" if key == "collision_rate" else ""

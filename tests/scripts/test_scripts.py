@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from rpf_torchrl.reproduce import claims_report, results_tables
+
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["training=debug", "training.total_steps=300", "evaluation.interval=300", "evaluation.num_episodes=4",
         "logger.progress_bar=false"]
@@ -210,6 +212,8 @@ def test_reproduce_report_writes_claims_md_or_names_the_missing_file(tmp_path, c
     _script("reproduce").main(["report", "--out", str(tmp_path)])
     table = (tmp_path / "claims.md").read_text()
     assert table == capsys.readouterr().out
+    claims = claims_report(tmp_path)
+    assert claims.count("\n") == 14 and table == claims + "\n" + results_tables(tmp_path)
     assert "RPF learns faster" in table and "fallback use grows" in table
     assert "\n| in distribution (" in table and "\n| out of distribution: set speed" in table  # results_tables
 
