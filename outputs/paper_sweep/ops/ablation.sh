@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# ablation.sh [commit=f579f4d]: once the sweep's DQN population has ended (so that it takes the freed core),
-# three RPF ablations one after the other, each seeds 0-2, experiment=paper otherwise, to 1M steps:
+# ablation.sh [commit=f579f4d]: once the whole sweep has ended (its RPF population split onto both cores by
+# split_rpf.sh comes first), three RPF ablations, the first two side by side, then the third, each seeds 0-2,
+# experiment=paper otherwise, to 1M steps:
 #   prior_third: xavier_normal init (as the sweep) with the prior scaled by beta = 1/3 (agent.prior_scale=0.3333),
 #         so the prior is as wide as torch's init gives it (std over members of p(s) 0.28-0.35 -> ~0.10-0.12):
 #         does the prior's width, not f's init, decide the waits? (run 1: torch init waited in none of 3 seeds)
@@ -9,7 +10,7 @@
 #   egreedy: epsilon-greedy exploration (1 -> 0.05) instead of Thompson sampling of a member per episode.
 # Re-running resumes each from its checkpoint (a finished one only re-reads its checkpoint and returns).
 C=${1:-f579f4d}; W=/work/frozen/$C; A=/work/runs/ablation
-while pgrep -f "hydra.run.dir=/work/runs/paper_sweep/dqn_seeds" >/dev/null; do sleep 60; done
+while pgrep -f "hydra.run.dir=/work/runs/paper_sweep/" >/dev/null; do sleep 60; done
 mkdir -p $A/logs; cd $W
 run() {  # name overrides...
   local n=$1; shift
@@ -19,6 +20,7 @@ run() {  # name overrides...
     logger.progress_bar=false hydra.run.dir=$A/rpf_${n}_seeds0-1-2 >> $A/logs/rpf_$n.log 2>&1
   echo "$(date +%T) end $n rc $?" >> $A/logs/LAUNCH
 }
-run prior_third agent.prior_scale=0.3333
-run loop training.num_envs=4 training.steps_per_collect=25
+run prior_third agent.prior_scale=0.3333 &
+run loop training.num_envs=4 training.steps_per_collect=25 &
+wait
 run egreedy agent.exploration=egreedy

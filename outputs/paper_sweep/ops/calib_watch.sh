@@ -5,7 +5,7 @@ while true; do
   for M in $(seq 1300000 100000 3000000); do
     f=$O/$M/calibration_rpf.txt
     if [ ! -e $f ] && [ $(ls -d $O/$M/rpf_seeds*/rpf_seed* 2>/dev/null | wc -l) -ge 5 ]; then
-      cd /work/main && OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python outputs/paper_sweep/calibration.py $O/$M/rpf_seeds0-1-2-3-4 > $f.tmp 2>&1 && mv $f.tmp $f
+      cd /work/main && OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python outputs/paper_sweep/calibration.py $O/$M/rpf_seeds* > $f.tmp 2>&1 && mv $f.tmp $f
     fi
   done
   sleep 120

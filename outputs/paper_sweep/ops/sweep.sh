@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The paper sweep (issue 14) from a frozen worktree; running it again resumes each population from its checkpoint.
-# One RPF population of seeds 0-4 and one DQN population of seeds 0-4, side by side (one core each), nice 5.
+# One RPF population of seeds 0-4 and one DQN population of seeds 0-4, side by side (one core each), nice 5;
+# once split_rpf.sh has split RPF's population (rpf_seeds3-4/ exists), RPF resumes as [0,1,2] and [3,4].
 set -u
 C=${1:-f579f4d}; AGENTS=${2:-"rpf dqn"}
 W=/work/frozen/$C
@@ -15,4 +16,10 @@ launch() {  # agent seeds-list dirname nice
     hydra.run.dir=$S/$3 >> $S/logs/$3.log 2>&1 &
   echo "$3 pid $!"
 }
-for a in $AGENTS; do launch $a 0,1,2,3,4 ${a}_seeds0-1-2-3-4 5; done
+for a in $AGENTS; do
+  if [ $a = rpf ] && [ -d $S/rpf_seeds3-4 ]; then  # split onto both cores by split_rpf.sh
+    launch rpf 0,1,2 rpf_seeds0-1-2-3-4 5; launch rpf 3,4 rpf_seeds3-4 5
+  else
+    launch $a 0,1,2,3,4 ${a}_seeds0-1-2-3-4 5
+  fi
+done
