@@ -400,9 +400,14 @@ def load_agent(path: str | os.PathLike) -> tuple[EnsembleQNetwork, Config]:
     blob = read_agent_file(path)
     c = blob["config"]
     try:
+        agent = dict(c["agent"])
+        if isinstance(agent.get("network", {}), dict):
+            # files written before agent.network.init existed (2a1ea18) were all trained with torch's init;
+            # the schema's default (xavier_normal) would misreport them
+            agent["network"] = {"init": "torch", **agent.get("network", {})}
         cfg = Config(
             env=IntersectionConfig(**c["env"]),
-            agent=AgentConfig(**c["agent"]),  # its network dict becomes a NetworkConfig in __post_init__
+            agent=AgentConfig(**agent),  # its network dict becomes a NetworkConfig in __post_init__
             evaluation=EvaluationConfig(**c["evaluation"]),
             seed=c["seed"],
             experiment_name=c["experiment_name"],

@@ -168,6 +168,20 @@ def test_the_shipped_agents_load_with_weights_only():
     assert read_agent_file(SHIPPED)["step"] > 0
 
 
+def test_an_agent_file_without_the_init_key_reports_torchs_init(tmp_path):
+    # agent files from before agent.network.init existed were trained with torch's init (the only one then)
+    blob = torch.load(SHIPPED, weights_only=True)
+    agent = blob["config"]["agent"]
+    for init, expected in ((None, "torch"), ("xavier_normal", "xavier_normal"), ("torch", "torch")):
+        network = {k: v for k, v in agent["network"].items() if k != "init"}
+        if init is not None:
+            network["init"] = init
+        torch.save({**blob, "config": {**blob["config"], "agent": {**agent, "network": network}}}, tmp_path / "a.pt")
+        net, cfg = load_agent(tmp_path / "a.pt")
+        assert cfg.agent.network.init == expected
+        assert all(torch.equal(v, net.state_dict()[k]) for k, v in blob["net"].items())
+
+
 def _bad_agent_files(tmp_path):
     blob = torch.load(SHIPPED, weights_only=True)
     (tmp_path / "empty.pt").write_bytes(b"")
