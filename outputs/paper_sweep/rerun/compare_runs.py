@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rpf_torchrl.plotting import read_step_csv
+from rpf_torchrl.plotting import read_step_csv, seed_matrix
 
 HERE = Path(__file__).resolve().parent
 RUN1 = {"rpf": HERE.parent / "2M", "dqn": HERE.parent / "3M"}
@@ -24,18 +24,10 @@ SEEDS = range(5)
 COLUMNS = (("eval/return", "return"), ("eval/success_rate", "success"), ("eval/timeout_rate", "time-outs"))
 
 
-def load(folder: Path, agent: str) -> dict[int, dict[str, np.ndarray]]:
-    runs = {}
-    for s in SEEDS:
-        f = folder / f"metrics_{agent}_seed{s}.csv"
-        if f.exists():
-            runs[s] = read_step_csv(f)
-    return runs
-
-
-def at(run: dict[str, np.ndarray], step: int, key: str) -> float:
-    hit = run["step"] == step
-    return float(run[key][hit][0]) if hit.any() else np.nan
+def load(folder: Path, agent: str) -> dict[int, dict]:
+    """``{seed: {"metrics": columns}}`` (the shape :func:`seed_matrix` reads) of the seeds with a file."""
+    files = {s: folder / f"metrics_{agent}_seed{s}.csv" for s in SEEDS}
+    return {s: {"metrics": read_step_csv(f)} for s, f in files.items() if f.exists()}
 
 
 def main(rerun_folder: str) -> str:
@@ -46,15 +38,19 @@ def main(rerun_folder: str) -> str:
         one, two = load(RUN1[agent], agent), load(Path(rerun_folder), agent)
         if sorted(one) != list(SEEDS) or sorted(two) != list(SEEDS):
             continue
-        last = min(min(r["step"].max() for r in one.values()), min(r["step"].max() for r in two.values()))
-        for step in range(100_000, int(last) + 1, 100_000):
+        # {key: ([S, steps] run 1, [S, steps] rerun)} on the 100k steps every seed of both runs has
+        tables = {key: (seed_matrix(one, key), seed_matrix(two, key)) for key, _ in COLUMNS}
+        (s1, _), (s2, _) = tables["eval/return"]
+        steps = [s for s in np.intersect1d(s1, s2) if s > 0 and s % 100_000 == 0]
+        for step in steps:
             cells = []
             for key, _ in COLUMNS:
-                for runs in (one, two):
-                    v = np.array([at(runs[s], step, key) for s in SEEDS])
+                for run_steps, values in tables[key]:
+                    v = values[:, run_steps == step].ravel()
                     cells.append(f"{v.mean():.2f} ± {v.std():.2f}")
-            diff = max(abs(at(one[s], step, "eval/return") - at(two[s], step, "eval/return")) for s in SEEDS)
-            rows.append(f"| {agent.upper()} | {step // 1000}k | " + " | ".join(cells) + f" | {diff:.2f} |")
+            (a_steps, a), (b_steps, b) = tables["eval/return"]
+            diff = np.abs(a[:, a_steps == step] - b[:, b_steps == step]).max()
+            rows.append(f"| {agent.upper()} | {int(step) // 1000}k | " + " | ".join(cells) + f" | {diff:.2f} |")
     return "\n".join(rows)
 
 
