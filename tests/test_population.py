@@ -34,7 +34,7 @@ def test_each_seed_of_a_population_is_bitwise_the_seed_trained_alone(agent, tmp_
     # (a batch-size-dependent torch.pow in the IDM made seeds differ in the last bit here, issue 14 session)
     finals = train(compose(base + ["training.seeds=[3,1,4,0]"]), run_dir=tmp_path / "pop")
     assert [f["seed"] for f in finals] == [3, 1, 4, 0] and all(f["steps"] == 600 for f in finals)
-    for seed in (3, 4):
+    for seed in (1, 4):  # agents 1 and 2 of the population (agent 0's members start where they do alone)
         alone = tmp_path / f"alone{seed}"
         train(compose(base + [f"seed={seed}"]), run_dir=alone)
         member = tmp_path / "pop" / f"{agent}_seed{seed}"
@@ -46,7 +46,7 @@ def test_each_seed_of_a_population_is_bitwise_the_seed_trained_alone(agent, tmp_
         assert cfg["seed"] == seed and cfg["training"]["seeds"] is None
         assert (member / "checkpoint" / "LATEST").exists() and (member / "train_log.csv").exists()
     # the seeds' runs differ from each other (independent agents, not copies)
-    assert _bytes(tmp_path / "pop" / f"{agent}_seed3" / "metrics.csv") != _bytes(
+    assert _bytes(tmp_path / "pop" / f"{agent}_seed1" / "metrics.csv") != _bytes(
         tmp_path / "pop" / f"{agent}_seed4" / "metrics.csv")
 
 

@@ -151,6 +151,8 @@ class _TrunkBase(nn.Module):
 
     n_actions: int
     dueling: bool
+    #: S agents of ``K = G / S`` members each (set by :class:`EnsembleQNetwork`); see :meth:`_run_agents`
+    population_size: int = 1
 
     def layers(self) -> list[EnsembleLinear]:
         raise NotImplementedError
@@ -174,7 +176,7 @@ class _TrunkBase(nn.Module):
         if _have_forward_hooks(layers):
             # through the modules, so that their hooks run (and see outputs that are not modified later)
             return self._run(obs_KNO, layers, inplace=False)
-        return self._run(obs_KNO, [_BoundLinear(layer.weight, layer.bias) for layer in layers], inplace=True)
+        return self._run_agents(obs_KNO, [layer.weight for layer in layers], [layer.bias for layer in layers])
 
     def functional(self, weights: Sequence[Tensor], obs_GNO: Tensor) -> Tensor:
         """Same as :meth:`forward` with the given ``weights`` (:meth:`weights` order, each ``[G, ...]``).
@@ -187,8 +189,34 @@ class _TrunkBase(nn.Module):
         >>> torch.equal(trunk.functional(trunk.weights(), x), trunk(x))
         True
         """
-        linears = [_BoundLinear(weights[i], weights[i + 1]) for i in range(0, len(weights), 2)]
-        return self._run(obs_GNO, linears, inplace=True)
+        return self._run_agents(obs_GNO, list(weights[0::2]), list(weights[1::2]))
+
+    def _run_agents(self, obs_GNO: Tensor, weight: list[Tensor], bias: list[Tensor]) -> Tensor:
+        """:meth:`_run` of all ``G = S K`` members, each agent's result bit for bit what it gets alone.
+
+        A matmul's result may depend on where its operands start in memory: on an AVX2 CPU here,
+        ``baddbmm``'s members whose output started off a 16-byte boundary differed in the last bit from
+        the same member's in a fresh tensor, and so did gradients computed from a misaligned slice of an
+        upstream gradient (``tests/modules/test_ensemble_qnetwork.py``). A fresh tensor starts on a 64-byte
+        boundary (torch's CPU allocator). So all agents go through one batched pass only when every
+        agent's block of every activation, weight and gradient of the pass is a multiple of 64 bytes
+        (``K N`` a multiple of 16, and ``K · in · out`` of every layer), as in the update's ``[K, 32]``
+        batch. Otherwise (acting on one state per agent) each agent's pass runs alone on its slices of
+        the input and weights (copied to fresh tensors where they start off a 64-byte boundary), the
+        gradient of its output likewise copied before its backward, and the outputs are concatenated.
+        """
+        S = self.population_size
+        G, N, _ = obs_GNO.shape
+        K = G // S
+        if S == 1 or ((K * N) % 16 == 0 and all((K * w.shape[1] * w.shape[2]) % 16 == 0 for w in weight)):
+            return self._run(obs_GNO, [_BoundLinear(w, b) for w, b in zip(weight, bias)], inplace=True)
+        outs = []
+        for s in range(S):
+            rows = slice(s * K, (s + 1) * K)
+            linears = [_BoundLinear(_aligned(w[rows]), _aligned(b[rows])) for w, b in zip(weight, bias)]
+            out = self._run(_aligned(obs_GNO[rows]), linears, inplace=True)
+            outs.append(_AlignedGrad.apply(out) if out.requires_grad else out)
+        return torch.cat(outs)
 
     def _head(self, out_KNH: Tensor) -> Tensor:
         if not self.dueling:
@@ -294,6 +322,23 @@ def _have_forward_hooks(modules: Sequence[nn.Module]) -> bool:
     if _module._global_forward_hooks or _module._global_forward_pre_hooks:
         return True
     return any(m._forward_hooks or m._forward_pre_hooks for m in modules)
+
+
+def _aligned(t: Tensor) -> Tensor:
+    """``t``, or a fresh copy of it when its data starts off a 64-byte boundary (a fresh tensor's)."""
+    return t if t.data_ptr() % 64 == 0 else t.clone(memory_format=torch.contiguous_format)
+
+
+class _AlignedGrad(torch.autograd.Function):
+    """Identity whose backward hands on the incoming gradient as :func:`_aligned` of it."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> Tensor:
+        return _aligned(g)
 
 
 class _BoundLinear:
@@ -429,6 +474,9 @@ class EnsembleQNetwork(nn.Module):
         trunk = {k: v for k, v in self._arch.items()}
         self.f = trunk_cls(**trunk, num_members=self.total_members, frozen=False)
         self.prior = trunk_cls(**trunk, num_members=self.total_members, frozen=True) if prior_scale > 0.0 else None
+        for t in (self.f, self.prior):
+            if t is not None:
+                t.population_size = population_size
 
     # ------------------------------------------------------------------ populations
     @classmethod

@@ -19,6 +19,14 @@ def _obs(*shape, seed=0):
 
 
 @pytest.fixture
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
 def net():
     torch.manual_seed(0)
     return EnsembleQNetwork(num_members=4)
@@ -298,3 +306,36 @@ def test_plain_mlp_architecture_for_any_observation_and_action_count():
     pop = EnsembleQNetwork.stack([net, other])
     x = torch.randn(6, 4)
     assert torch.equal(pop(torch.cat([x, x]))[6:], other(x)) and pop.agent(1).obs_dim == 4
+
+
+@pytest.mark.parametrize("arch", [dict(num_members=10), dict(num_members=1, prior_scale=0.0),
+                                  dict(num_members=3, n_actions=5, obs_dim=5, num_cells=[7, 3])])
+@pytest.mark.parametrize("rows", [1, 2, 3, 32])
+def test_each_agent_of_a_population_is_bitwise_the_agent_alone(arch, rows, one_thread):
+    # every output and weight gradient of agent s in a population equals the agent's alone, bit for bit,
+    # for any rows per agent: one state per agent (acting, `rows=1`) put agent s's members off the 16-byte
+    # boundaries of their outputs alone, and baddbmm's last bit depends on that on an AVX2 CPU here.
+    # At one torch thread, as training runs (with two, a kernel may split a small batch's sums differently)
+    torch.manual_seed(1)
+    agents = [EnsembleQNetwork(**arch) for _ in range(3)]
+    pop = EnsembleQNetwork.stack(agents)
+    K, O, A_ = pop.num_members, pop.obs_dim, pop.n_actions
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(3 * rows, O, generator=g)
+    x_aligned = torch.randn(3 * K, rows, O, generator=g)
+    up = torch.randn(3 * K, rows, A_, generator=g)  # an upstream gradient
+    q = pop(x)
+    q_aligned = pop(x_aligned, member_aligned=True)
+    grads = torch.autograd.grad(q_aligned, list(pop.f.parameters()), up)
+    prior = pop.prior_values(x)
+    for s, agent in enumerate(agents):
+        # the agent alone gets its inputs in fresh tensors, as in a single run (a view at the population's
+        # offset would not be what a single run sees)
+        rs, ms = slice(s * rows, (s + 1) * rows), slice(s * K, (s + 1) * K)
+        assert torch.equal(q[rs], agent(x[rs].clone()))
+        alone = agent(x_aligned[ms].clone(), member_aligned=True)
+        assert torch.equal(q_aligned[ms], alone)
+        for gp, ga in zip(grads, torch.autograd.grad(alone, list(agent.f.parameters()), up[ms].clone())):
+            assert torch.equal(gp[ms], ga)
+        if prior is not None:
+            assert torch.equal(prior[rs], agent.prior_values(x[rs].clone()))
