@@ -174,7 +174,8 @@ class _TrunkBase(nn.Module):
         if obs_KNO.dim() != 3 or obs_KNO.shape[0] != K:
             raise ValueError(f"trunk expects input [K={K}, N, in], got {tuple(obs_KNO.shape)}")
         if _have_forward_hooks(layers):
-            # through the modules, so that their hooks run (and see outputs that are not modified later)
+            # through the modules, so that their hooks run (and see outputs that are not modified later);
+            # one pass for all agents, not per agent as in _run_agents
             return self._run(obs_KNO, layers, inplace=False)
         return self._run_agents(obs_KNO, [layer.weight for layer in layers], [layer.bias for layer in layers])
 
@@ -200,15 +201,16 @@ class _TrunkBase(nn.Module):
         upstream gradient (``tests/modules/test_ensemble_qnetwork.py``). A fresh tensor starts on a 64-byte
         boundary (torch's CPU allocator). So all agents go through one batched pass only when every
         agent's block of every activation, weight and gradient of the pass is a multiple of 64 bytes
-        (``K N`` a multiple of 16, and ``K · in · out`` of every layer), as in the update's ``[K, 32]``
-        batch. Otherwise (acting on one state per agent) each agent's pass runs alone on its slices of
+        (in float32 ``K N`` a multiple of 16, and ``K · in · out`` of every layer), as in the update's
+        ``[K, 32]`` batch. Otherwise (acting on one state per agent) each agent's pass runs alone on its slices of
         the input and weights (copied to fresh tensors where they start off a 64-byte boundary), the
         gradient of its output likewise copied before its backward, and the outputs are concatenated.
         """
         S = self.population_size
         G, N, _ = obs_GNO.shape
         K = G // S
-        if S == 1 or ((K * N) % 16 == 0 and all((K * w.shape[1] * w.shape[2]) % 16 == 0 for w in weight)):
+        m = max(1, 64 // obs_GNO.element_size())  # elements per 64 bytes (16 in float32)
+        if S == 1 or ((K * N) % m == 0 and all((K * w.shape[1] * w.shape[2]) % m == 0 for w in weight)):
             return self._run(obs_GNO, [_BoundLinear(w, b) for w, b in zip(weight, bias)], inplace=True)
         outs = []
         for s in range(S):
