@@ -1,4 +1,5 @@
-"""Shared fixtures: a tiny batched EnvBase with the project's observation/action-mask/action layout (module and transform tests)."""
+"""Shared fixtures: a tiny batched EnvBase with the project's observation/action-mask/action layout (module
+and transform tests); one torch thread."""
 
 import pytest
 import torch
@@ -68,3 +69,13 @@ class MockIntersectionEnv(EnvBase):
 def mock_env_cls():
     """The :class:`MockIntersectionEnv` class (a fixture, so tests need no package imports)."""
     return MockIntersectionEnv
+
+
+@pytest.fixture
+def one_thread():
+    """One torch thread for the test, as training runs (thousands of tiny ops: faster, immune to other
+    processes on the cores, and a matmul's sums split the same way every time)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

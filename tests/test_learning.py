@@ -39,15 +39,6 @@ def cv_of_greedy_mean_action(q_BKA: torch.Tensor, mask_BA: torch.Tensor) -> tupl
     return action, q_chosen.std(-1, unbiased=False) / q_chosen.mean(-1).abs()
 
 
-@pytest.fixture
-def one_thread():
-    # thousands of tiny ops: one thread is faster and immune to other processes on the cores
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_rpf_ensemble_learns_tiny_mdp_and_is_uncertain_off_distribution(one_thread):
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)

@@ -19,14 +19,6 @@ def _obs(*shape, seed=0):
 
 
 @pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture
 def net():
     torch.manual_seed(0)
     return EnsembleQNetwork(num_members=4)
