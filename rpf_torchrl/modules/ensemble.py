@@ -202,9 +202,9 @@ class _TrunkBase(nn.Module):
         boundary (torch's CPU allocator). So all agents go through one batched pass only when every
         agent's block of every activation, weight and gradient of the pass is a multiple of 64 bytes
         (in float32 ``K N`` a multiple of 16, and ``K · in · out`` of every layer), as in the update's
-        ``[K, 32]`` batch. Otherwise (acting on one state per agent) each agent's pass runs alone on its slices of
-        the input and weights (copied to fresh tensors where they start off a 64-byte boundary), the
-        gradient of its output likewise copied before its backward, and the outputs are concatenated.
+        ``[K, 32]`` batch. Otherwise (acting on one state per agent) each agent's pass runs alone on its
+        slices of the input and weights (copied to fresh tensors where they start off a 64-byte boundary),
+        the gradient of its output likewise copied before its backward, and the outputs are concatenated.
         """
         S = self.population_size
         G, N, _ = obs_GNO.shape

@@ -314,19 +314,19 @@ def test_each_agent_of_a_population_is_bitwise_the_agent_alone(arch, rows, one_t
     K, O, A_ = pop.num_members, pop.obs_dim, pop.n_actions
     g = torch.Generator().manual_seed(2)
     x = torch.randn(3 * rows, O, generator=g)
-    x_aligned = torch.randn(3 * K, rows, O, generator=g)
+    obs_KMO = torch.randn(3 * K, rows, O, generator=g)
     up = torch.randn(3 * K, rows, A_, generator=g)  # an upstream gradient
     q = pop(x)
-    q_aligned = pop(x_aligned, member_aligned=True)
-    grads = torch.autograd.grad(q_aligned, list(pop.f.parameters()), up)
+    q_KMA = pop(obs_KMO, member_aligned=True)
+    grads = torch.autograd.grad(q_KMA, list(pop.f.parameters()), up)
     prior = pop.prior_values(x)
     for s, agent in enumerate(agents):
         # the agent alone gets its inputs in fresh tensors, as in a single run (a view at the population's
         # offset would not be what a single run sees)
         rs, ms = slice(s * rows, (s + 1) * rows), slice(s * K, (s + 1) * K)
         assert torch.equal(q[rs], agent(x[rs].clone()))
-        alone = agent(x_aligned[ms].clone(), member_aligned=True)
-        assert torch.equal(q_aligned[ms], alone)
+        alone = agent(obs_KMO[ms].clone(), member_aligned=True)
+        assert torch.equal(q_KMA[ms], alone)
         for gp, ga in zip(grads, torch.autograd.grad(alone, list(agent.f.parameters()), up[ms].clone())):
             assert torch.equal(gp[ms], ga)
         if prior is not None:
