@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # final.sh: once all ten runs have 3M snapshots: evaluate them (milestone 3M, both methods),
-# summarise into outputs/paper_sweep/rerun/3M and into outputs/paper (with the seed-0 agents), the claims report,
+# summarise into outputs/paper_sweep/run3/3M and into outputs/paper (with the seed-0 agents), the claims report,
 # the stop-point comparison and the value calibration of the 3M agents. Commit after reading them.
 set -e
 have() { [ $(ls -d /work/runs/paper_snap/$1/$2_seeds*/$2_seed* 2>/dev/null | wc -l) -ge 5 ]; }
@@ -12,5 +12,5 @@ $PY scripts/reproduce.py summarize --sweep-dir $E --out outputs/paper --min-step
 $PY scripts/reproduce.py report --out outputs/paper
 mkdir -p outputs/paper/evaluations; for d in $E/*_seed*/; do cp $d/evaluation.json outputs/paper/evaluations/$(basename $d).json; done
 $PY outputs/paper_sweep/stop_point.py $E outputs/paper/stop_point.json > /work/runs/paper_snap/stop_point_3M.log 2>&1
-$PY outputs/paper_sweep/calibration.py $E > outputs/paper_sweep/rerun/3M/calibration.txt 2>&1
+$PY outputs/paper_sweep/calibration.py $E > outputs/paper_sweep/run3/3M/calibration.txt 2>&1
 echo "$(date +%T) final done" >> /work/runs/paper_snap/LOG

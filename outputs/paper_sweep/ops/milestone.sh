@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # milestone.sh <step> <label>: evaluate the snapshot agents at <step> (those not yet evaluated there) and, once
-# both methods are in, summarise into outputs/paper_sweep/rerun/<label> (else copy the evaluations and curves only)
+# both methods are in, summarise into outputs/paper_sweep/run3/<label> (else copy the evaluations and curves only)
 set -e
-STEP=$1; L=$2; E=/work/runs/milestone_eval/$L; O=/work/main/outputs/paper_sweep/rerun/$L
+STEP=$1; L=$2; E=/work/runs/milestone_eval/$L; O=/work/main/outputs/paper_sweep/run3/$L
 mkdir -p $E
 for d in /work/runs/paper_snap/$STEP/*/*_seed*/; do r=$(basename $d); [ -e $E/$r ] || { mkdir -p $E/$r; cp $d/* $E/$r/; }; done
 cd /work/main

@@ -4,6 +4,9 @@
 # once split_rpf.sh has split RPF's population (rpf_seeds3-4/ exists), RPF resumes as [0,1,2] and [3,4].
 set -u
 C=${1:-f579f4d}; AGENTS=${2:-"rpf dqn"}
+# Checkpoint interval: set when a sweep starts, kept for its resumes (the trainer checks it against the
+# checkpoint). 10k steps since the 2026-12-17 12:00 UTC restart (50k before): a session's end loses <= 10k steps.
+CKPT=${CKPT:-10000}
 W=/work/frozen/$C
 [ -d $W ] || git -C /work/main worktree add $W $C
 S=/work/runs/paper_sweep
@@ -12,7 +15,7 @@ mkdir -p $S/logs; echo $C > $S/COMMIT
 cd $W
 launch() {  # agent seeds-list dirname nice
   OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTHONPATH=$W nohup nice -n $4 $PY scripts/train.py experiment=paper agent=$1 \
-    "training.seeds=[$2]" training.checkpoint_interval=50000 logger.progress_bar=false \
+    "training.seeds=[$2]" training.checkpoint_interval=$CKPT logger.progress_bar=false \
     hydra.run.dir=$S/$3 >> $S/logs/$3.log 2>&1 &
   echo "$3 pid $!"
 }
