@@ -51,6 +51,7 @@ FORMAT = 1
 RESUMABLE_KEYS = frozenset({
     "training.total_steps",
     "training.stop_after_steps",
+    "training.checkpoint_interval",  # when checkpoints are written changes no number (tests/test_train.py)
     "training.resume",
     "logger.progress_bar",
     "logger.log_interval",

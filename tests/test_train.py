@@ -161,6 +161,21 @@ def test_resume_accepts_the_documented_changes(stopped_run, tmp_path):
     assert final["steps"] == 600
 
 
+def test_a_resume_under_another_checkpoint_interval_ends_as_the_uninterrupted_run(stopped_run, tmp_path):
+    # the stopped run checkpointed every 200 steps to 400; resumed, it checkpoints every 100 to 600
+    train(compose(TINY + ["seed=3"]), run_dir=tmp_path / "full")
+    run = tmp_path / "rpf_seed3"
+    shutil.copytree(stopped_run, run)
+    train(compose(TINY + ["seed=3", "training.checkpoint_interval=100", "training.stop_after_steps=550"]), run_dir=run)
+    assert (run / "checkpoint" / "LATEST").read_text().strip() == "step_000000000500"  # the new interval's
+    final = train(compose(TINY + ["seed=3", "training.checkpoint_interval=100"]), run_dir=run)
+    assert final["steps"] == 600
+    assert (run / "metrics.csv").read_bytes() == (tmp_path / "full" / "metrics.csv").read_bytes()
+    full_net = torch.load(tmp_path / "full" / "agent.pt", weights_only=True)["net"]
+    res_net = torch.load(run / "agent.pt", weights_only=True)["net"]
+    assert all(torch.equal(full_net[k], res_net[k]) for k in full_net)
+
+
 def test_a_moved_run_folder_resumes_its_logs_in_place(stopped_run, tmp_path):
     full = tmp_path / "full"
     train(compose(TINY + ["seed=3"]), run_dir=full)
