@@ -6,6 +6,7 @@
 set -u
 C=${1:-f579f4d}; N=/work/notes; S=/work/runs/paper_sweep
 mkdir -p $N /work/runs
+[ -x /work/main/.venv/bin/python ] || make -C /work/main setup   # a new machine: the environment first
 for f in "$(dirname "$(readlink -f "$0")")"/*.sh; do  # a new file, renamed over the old: a running script keeps its own
   cmp -s "$f" $N/$(basename "$f") || { cp "$f" $N/.tmp.sh && mv $N/.tmp.sh $N/$(basename "$f"); }
 done
@@ -13,6 +14,7 @@ cd $N
 if pgrep -f "hydra.run.dir=$S/" >/dev/null; then
   echo "the sweep is running: not relaunched"
 else
+  ls $S/*/*_seed*/checkpoint/LATEST >/dev/null 2>&1 || echo "no checkpoint under $S: the sweep starts from zero"
   bash sweep.sh $C   # resumes each population from its checkpoint (a finished one exits at once); none: from zero
 fi
 start() {  # name command...: start unless a process of that script runs
