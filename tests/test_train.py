@@ -108,9 +108,7 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(agent, tmp_path):
     resumed = train(compose(base), run_dir=tmp_path / "resumed")
     assert resumed["steps"] == 600
     assert (tmp_path / "full" / "metrics.csv").read_bytes() == (tmp_path / "resumed" / "metrics.csv").read_bytes()
-    full_net = torch.load(tmp_path / "full" / "agent.pt", weights_only=True)["net"]
-    res_net = torch.load(tmp_path / "resumed" / "agent.pt", weights_only=True)["net"]
-    assert all(torch.equal(full_net[k], res_net[k]) for k in full_net)
+    assert _same_networks(tmp_path / "full", tmp_path / "resumed")
     # the logger's files: the rows logged after the checkpoint by the killed run are not duplicated
     full_logs, res_logs = _scalar_logs(tmp_path / "full"), _scalar_logs(tmp_path / "resumed")
     assert set(full_logs) == set(res_logs) and "train/loss" in full_logs
@@ -131,6 +129,21 @@ def stopped_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("stopped") / "rpf_seed3"
     train(compose(TINY + ["seed=3", "training.stop_after_steps=400"]), run_dir=run)
     return run
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_run(tmp_path_factory):
+    """The same run of TINY with seed 3, not stopped: what every resume of ``stopped_run`` must end as."""
+    run = tmp_path_factory.mktemp("full") / "rpf_seed3"
+    train(compose(TINY + ["seed=3"]), run_dir=run)
+    return run
+
+
+def _same_networks(a, b) -> bool:
+    """Whether the ``agent.pt`` files in run folders ``a`` and ``b`` hold equal tensors."""
+    net_a = torch.load(a / "agent.pt", weights_only=True)["net"]
+    net_b = torch.load(b / "agent.pt", weights_only=True)["net"]
+    return set(net_a) == set(net_b) and all(torch.equal(net_a[k], net_b[k]) for k in net_a)
 
 
 @pytest.mark.parametrize("override, key", [
@@ -161,24 +174,21 @@ def test_resume_accepts_the_documented_changes(stopped_run, tmp_path):
     assert final["steps"] == 600
 
 
-def test_a_resume_under_another_checkpoint_interval_ends_as_the_uninterrupted_run(stopped_run, tmp_path):
+def test_a_resume_under_another_checkpoint_interval_ends_as_the_uninterrupted_run(stopped_run, uninterrupted_run,
+                                                                                   tmp_path):
     # the stopped run checkpointed every 200 steps to 400; resumed, it checkpoints every 100 to 600
-    train(compose(TINY + ["seed=3"]), run_dir=tmp_path / "full")
     run = tmp_path / "rpf_seed3"
     shutil.copytree(stopped_run, run)
     train(compose(TINY + ["seed=3", "training.checkpoint_interval=100", "training.stop_after_steps=550"]), run_dir=run)
     assert (run / "checkpoint" / "LATEST").read_text().strip() == "step_000000000500"  # the new interval's
     final = train(compose(TINY + ["seed=3", "training.checkpoint_interval=100"]), run_dir=run)
     assert final["steps"] == 600
-    assert (run / "metrics.csv").read_bytes() == (tmp_path / "full" / "metrics.csv").read_bytes()
-    full_net = torch.load(tmp_path / "full" / "agent.pt", weights_only=True)["net"]
-    res_net = torch.load(run / "agent.pt", weights_only=True)["net"]
-    assert all(torch.equal(full_net[k], res_net[k]) for k in full_net)
+    assert (run / "metrics.csv").read_bytes() == (uninterrupted_run / "metrics.csv").read_bytes()
+    assert _same_networks(uninterrupted_run, run)
 
 
-def test_a_moved_run_folder_resumes_its_logs_in_place(stopped_run, tmp_path):
-    full = tmp_path / "full"
-    train(compose(TINY + ["seed=3"]), run_dir=full)
+def test_a_moved_run_folder_resumes_its_logs_in_place(stopped_run, uninterrupted_run, tmp_path):
+    full = uninterrupted_run
     moved = tmp_path / "moved" / "rpf_seed3"
     shutil.copytree(stopped_run, moved)  # the original stays where it was: nothing may be written there
     before = {p: p.stat().st_mtime_ns for p in stopped_run.rglob("*")}
@@ -188,9 +198,8 @@ def test_a_moved_run_folder_resumes_its_logs_in_place(stopped_run, tmp_path):
     assert _scalar_logs(moved)["eval/return"] == _scalar_logs(full)["eval/return"]
 
 
-def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_one(stopped_run, tmp_path):
-    full = tmp_path / "full"
-    train(compose(TINY + ["seed=3"]), run_dir=full)
+def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_one(stopped_run, uninterrupted_run, tmp_path):
+    full = uninterrupted_run
     run = tmp_path / "rpf_seed3"
     shutil.copytree(stopped_run, run)
     obs = run / "checkpoint" / "step_000000000400" / "replay" / "storage" / "observation.memmap"
