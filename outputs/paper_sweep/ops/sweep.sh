@@ -4,8 +4,8 @@
 # once split_rpf.sh has split RPF's population (rpf_seeds3-4/ exists), RPF resumes as [0,1,2] and [3,4].
 set -u
 C=${1:-f579f4d}; AGENTS=${2:-"rpf dqn"}
-# Checkpoint interval: set when a sweep starts, kept for its resumes (f579f4d's trainer refuses a change; main allows it since 993f714; checks it against the
-# checkpoint). 10k steps since the 2026-12-17 12:00 UTC restart (50k before): a session's end loses <= 10k steps.
+# Checkpoint interval: set when a sweep starts and kept for its resumes (f579f4d's trainer refuses a change; main
+# allows one since 993f714). 10k steps since the 2026-12-17 12:00 UTC restart (50k before): a session's end loses <= 10k.
 CKPT=${CKPT:-10000}
 W=/work/frozen/$C
 [ -d $W ] || git -C /work/main worktree add $W $C
