@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # refresh.sh: copy run 3's evaluations so far into outputs/paper_sweep/run3/progress/ and put compare_runs.py's
-# tables into run3/README.md, between its "<!-- tables -->" and "<!-- /tables -->" lines. Commit after reading.
+# tables into run3/README.md, between its "<!-- tables -->" and "<!-- /tables -->" lines, and bring the "RPF's to Nk
+# steps, DQN's to Mk, at HH:MM UTC" statements of the READMEs to the steps evaluated so far. Commit after reading.
 set -eu
 cd /work/main; P=outputs/paper_sweep/run3/progress; mkdir -p $P
 for d in /work/runs/paper_sweep/*/*_seed*/; do cp $d/metrics.csv $P/metrics_$(basename $d).csv; done
@@ -11,5 +12,17 @@ p = sys.argv[1]; s = open(p).read()
 head, rest = s.split("<!-- tables -->\n", 1)
 _, tail = rest.split("<!-- /tables -->\n", 1)
 open(p, "w").write(head + "<!-- tables -->\n" + os.environ["TABLES"] + "\n<!-- /tables -->\n" + tail)
+PY
+R=$(tail -n 1 $P/metrics_rpf_seed0.csv | cut -d, -f1); D=$(tail -n 1 $P/metrics_dqn_seed0.csv | cut -d, -f1)
+python3 - "$R" "$D" "$(date -u +%H:%M)" README.md outputs/paper_sweep/README.md outputs/paper_sweep/run3/README.md <<'PY'
+import re, sys  # the "RPF's to Nk steps, DQN's to Mk, at HH:MM UTC" statements: the steps evaluated so far
+k = lambda n: f"{n // 1000}k" if n < 10**6 else f"{n / 10**6:g}M"
+r, d, t, *paths = sys.argv[1:]
+for p in paths:
+    s = open(p).read()
+    s2 = re.sub(r"(RPF's to )\S+( steps, DQN's to )[^,\s]+(,?\s+(?:> )?at )\d\d:\d\d( UTC)",
+                lambda m: m[1] + k(int(r)) + m[2] + k(int(d)) + m[3] + t + m[4], s)
+    assert s2.count("UTC") == s.count("UTC") and re.search(r"RPF's to \S+ steps, DQN's to", s), p
+    open(p, "w").write(s2)
 PY
 echo "run 3 to $(tail -n 1 $P/metrics_rpf_seed0.csv | cut -d, -f1) (RPF), $(tail -n 1 $P/metrics_dqn_seed0.csv | cut -d, -f1) (DQN)"
