@@ -20,9 +20,9 @@ k = lambda n: f"{n // 1000}k" if n < 10**6 else f"{n / 10**6:g}M"
 r, d, t, *paths = sys.argv[1:]
 for p in paths:
     s = open(p).read()
-    s2 = re.sub(r"(RPF's to )\S+( steps, DQN's to )[^,\s]+(,?\s+(?:> )?at )\d\d:\d\d( UTC)",
+    s2, n = re.subn(r"(RPF's to )\S+( steps, DQN's to )[^,\s]+(,?\s+(?:> )?at )\d\d:\d\d( UTC)",
                 lambda m: m[1] + k(int(r)) + m[2] + k(int(d)) + m[3] + t + m[4], s)
-    assert s2.count("UTC") == s.count("UTC") and re.search(r"RPF's to \S+ steps, DQN's to", s), p
+    assert n == 1, f"{p}: {n} statements, not one"
     open(p, "w").write(s2)
 PY
-echo "run 3 to $(tail -n 1 $P/metrics_rpf_seed0.csv | cut -d, -f1) (RPF), $(tail -n 1 $P/metrics_dqn_seed0.csv | cut -d, -f1) (DQN)"
+echo "run 3 to $R (RPF), $D (DQN)"
