@@ -14,9 +14,9 @@ _, tail = rest.split("<!-- /tables -->\n", 1)
 open(p, "w").write(head + "<!-- tables -->\n" + os.environ["TABLES"] + "\n<!-- /tables -->\n" + tail)
 PY
 R=$(tail -n 1 $P/metrics_rpf_seed0.csv | cut -d, -f1); D=$(tail -n 1 $P/metrics_dqn_seed0.csv | cut -d, -f1)
-python3 - "$R" "$D" "$(date -u +%H:%M)" README.md outputs/paper_sweep/README.md outputs/paper_sweep/run3/README.md <<'PY'
+.venv/bin/python - "$R" "$D" "$(date -u +%H:%M)" README.md outputs/paper_sweep/README.md outputs/paper_sweep/run3/README.md <<'PY'
 import re, sys  # the "RPF's to Nk steps, DQN's to Mk, at HH:MM UTC" statements: the steps evaluated so far
-k = lambda n: f"{n // 1000}k" if n < 10**6 else f"{n / 10**6:g}M"
+from rpf_torchrl.reproduce import _steps_text as k  # the milestones' step labels: 800k, 1.35M
 r, d, t, *paths = sys.argv[1:]
 for p in paths:
     s = open(p).read()
