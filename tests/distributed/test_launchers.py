@@ -22,6 +22,7 @@ gets the same environment, as a cluster node with the package installed would.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -139,6 +140,65 @@ def assert_nothing_left(pattern: str, before: set[int] = frozenset(), timeout: f
     assert not left(), f"processes left behind: {left()}"
 
 
+def driver_log(sweep_dir: Path) -> str:
+    """The end of what the sweep's driver (``start_sweep``) printed."""
+    return (sweep_dir.parent / f"{sweep_dir.name}.driver.log").read_text()[-3000:]
+
+
+def _state(pid: int) -> str:
+    """The process's state letter (``T``: held by SIGSTOP; ``Z``: ended, not yet reaped); ``X`` once gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return "X"
+
+
+def signal_mid_run(signals: dict[int, int], runs: list[Path]) -> bool:
+    """Send each process its signal (``{pid: signal}``) at one instant when every run in ``runs`` has a
+    checkpoint, none is writing one and none has finished training; False, sending nothing, if one had
+    finished.
+
+    A signal that reaches a job after its training loop has ended tests nothing: submitit's USR2 handler
+    no longer runs once the job is exiting (the job then ends as if it had never been preempted), and a
+    kill there leaves a complete run. So the processes are held still (SIGSTOP) while the runs are
+    checked, then signalled and continued (SIGCONT): a signal is handled where the job was held. A run's
+    last ``metrics.csv`` row (step ``TOTAL``) is written before its last checkpoint, so "no such row"
+    means "still training".
+
+    A population writes its seeds' checkpoints one after the other; a job killed between two of them
+    leaves the seeds at different steps (see ``test_population_killed_while_writing_its_checkpoints_resumes``).
+    The launcher tests signal outside that window: while one is being written, the jobs go on and are
+    checked again.
+    """
+    deadline = time.time() + 300
+    while True:
+        assert time.time() < deadline, f"no moment when every run of {runs} had a checkpoint, none writing one"
+        for pid in signals:
+            os.kill(pid, signal.SIGSTOP)
+        try:
+            wait_for(lambda: all(_state(p) in "TtZX" for p in signals), timeout=30, what="the jobs to stop")
+            if any(_state(p) in "ZX" for p in signals) or any(TOTAL in steps_of(r) for r in runs):
+                return False
+            if all(has_checkpoint(r) and not writing_checkpoint(r) for r in runs):
+                for pid, sig in signals.items():
+                    os.kill(pid, sig)
+                return True
+        finally:
+            for pid in signals:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGCONT)
+        time.sleep(0.05)
+
+
+def attempts(tmp_path: Path, tries: int = 3):
+    """Sweep folders for up to ``tries`` runs of a scenario that interrupts jobs mid-run: the test breaks out
+    of its loop once ``signal_mid_run`` could signal them; if no try could (every job had finished training
+    before the test caught it, e.g. on a stalled machine), the test fails."""
+    for k in range(tries):
+        yield tmp_path / f"multirun{k}"
+    pytest.fail(f"in {tries} tries, the jobs finished training before they could be interrupted")
+
+
 def ray_processes() -> set[int]:
     return {p for p, c in processes().items() if "ray::" in c or "/ray/" in c or "raylet" in c}
 
@@ -227,16 +287,20 @@ def _start_and_wait_for_a_checkpoint(sweep_dir: Path, *args: str) -> subprocess.
 
 
 def test_submitit_local_job_killed_mid_run_resumes_when_the_sweep_is_launched_again(uninterrupted, tmp_path):
-    sweep_dir = tmp_path / "multirun"
-    driver = _start_and_wait_for_a_checkpoint(sweep_dir, *SUBMITIT)
-    try:
-        # the job of seed 0 dies (OOM killer, node loss)
-        os.kill(_submitit_task(sweep_dir, SEEDS[0]), signal.SIGKILL)
-        assert driver.wait(timeout=300) != 0  # the sweep reports the lost job ...
-    finally:
-        if driver.poll() is None:
-            os.killpg(driver.pid, signal.SIGKILL)
-    assert_nothing_left(str(sweep_dir), timeout=300)  # ... and the other job finishes by itself
+    for sweep_dir in attempts(tmp_path):
+        driver = _start_and_wait_for_a_checkpoint(sweep_dir, *SUBMITIT)
+        try:
+            # the job of seed 0 dies (OOM killer, node loss)
+            killed_mid_run = signal_mid_run({_submitit_task(sweep_dir, SEEDS[0]): signal.SIGKILL},
+                                            [sweep_dir / RUNS[0]])
+            rc = driver.wait(timeout=300)
+        finally:
+            if driver.poll() is None:
+                os.killpg(driver.pid, signal.SIGKILL)
+        assert_nothing_left(str(sweep_dir), timeout=300)  # the other job finishes by itself
+        if killed_mid_run:
+            break
+    assert rc != 0  # the sweep reports the lost job
     killed, other = sweep_dir / RUNS[0], sweep_dir / RUNS[1]
     assert TOTAL not in steps_of(killed)  # killed mid-run
     assert steps_of(other) == STEPS  # the other job was not disturbed
@@ -255,16 +319,18 @@ def test_submitit_local_preempted_job_is_requeued_and_resumes(uninterrupted, tmp
     controller starts it again) and, with ``training.resume=true``, the new job continues from the run
     folder's last checkpoint. The sweep itself never notices: it ends normally with every run complete.
     """
-    sweep_dir = tmp_path / "multirun"
-    driver = _start_and_wait_for_a_checkpoint(sweep_dir, *SUBMITIT)
-    try:
-        task = _submitit_task(sweep_dir, SEEDS[0])
-        os.kill(task, signal.SIGUSR2)
-        proc_rc = driver.wait(timeout=300)
-    finally:
-        if driver.poll() is None:
-            os.killpg(driver.pid, signal.SIGKILL)
-    assert proc_rc == 0, (sweep_dir.parent / "multirun.driver.log").read_text()[-3000:]
+    for sweep_dir in attempts(tmp_path):
+        driver = _start_and_wait_for_a_checkpoint(sweep_dir, *SUBMITIT)
+        try:
+            task = _submitit_task(sweep_dir, SEEDS[0])
+            preempted_mid_run = signal_mid_run({task: signal.SIGUSR2}, [sweep_dir / RUNS[0]])
+            proc_rc = driver.wait(timeout=300)
+        finally:
+            if driver.poll() is None:
+                os.killpg(driver.pid, signal.SIGKILL)
+        if preempted_mid_run:
+            break
+    assert proc_rc == 0, driver_log(sweep_dir)
     preempted = sweep_dir / RUNS[0]
     [at] = resumed_at(preempted)  # one requeue, which resumed from the checkpoint
     assert 0 < at < TOTAL
@@ -306,22 +372,24 @@ def test_ray_job_whose_worker_is_killed_is_retried_and_resumes(ray_installed, un
     One CPU for the whole cluster, so the jobs run one after the other and the one running when the
     first run folder gets its checkpoint is that run's.
     """
-    sweep_dir = tmp_path / "multirun"
     args = [*ray_local(num_cpus=1), "+hydra.launcher.ray.remote.max_retries=1"]
-    driver = start_sweep(sweep_dir, *args)
-    try:
-        wait_for(lambda: any(has_checkpoint(sweep_dir / r) for r in RUNS) or driver.poll() is not None,
-                 what="a first checkpoint")
-        assert driver.poll() is None
-        [killed] = [sweep_dir / r for r in RUNS if has_checkpoint(sweep_dir / r)]
-        [worker] = [p for p, c in processes().items() if c.startswith("ray::_run_job")]
-        os.kill(worker, signal.SIGKILL)
-        rc = driver.wait(timeout=300)
-    finally:
-        if driver.poll() is None:
-            os.killpg(driver.pid, signal.SIGTERM)
-            driver.wait(60)
-    assert rc == 0, (sweep_dir.parent / "multirun.driver.log").read_text()[-3000:]
+    for sweep_dir in attempts(tmp_path):
+        driver = start_sweep(sweep_dir, *args)
+        try:
+            wait_for(lambda: any(has_checkpoint(sweep_dir / r) for r in RUNS) or driver.poll() is not None,
+                     what="a first checkpoint")
+            assert driver.poll() is None
+            [killed] = [sweep_dir / r for r in RUNS if has_checkpoint(sweep_dir / r)]
+            [worker] = [p for p, c in processes().items() if c.startswith("ray::_run_job")]
+            killed_mid_run = signal_mid_run({worker: signal.SIGKILL}, [killed])
+            rc = driver.wait(timeout=300)
+        finally:
+            if driver.poll() is None:
+                os.killpg(driver.pid, signal.SIGTERM)
+                driver.wait(60)
+        if killed_mid_run:
+            break
+    assert rc == 0, driver_log(sweep_dir)
     [at] = resumed_at(killed)
     assert 0 < at < TOTAL
     for run in RUNS:
@@ -424,19 +492,6 @@ def population_checkpointed(pop: Path) -> bool:
     return all(has_checkpoint(pop / m) and not writing_checkpoint(pop / m) for m in POPS[pop.name])
 
 
-def signal_between_checkpoints(pops: list[Path], *signals: tuple[int, int]) -> None:
-    """Send each ``(pid, signal)`` once every population has a checkpoint, at a moment none is writing one.
-
-    A population writes its seeds' checkpoints one after the other; a job killed between two of them
-    leaves the seeds at different steps, which it cannot resume from (see
-    ``test_population_killed_while_writing_its_checkpoints_resumes``). The tests of the launchers kill
-    outside that window: the check comes right before the signals.
-    """
-    wait_for(lambda: all(population_checkpointed(p) for p in pops), what="a checkpoint of every population")
-    for pid, sig in signals:
-        os.kill(pid, sig)
-
-
 @pytest.fixture(scope="module")
 def pop_uninterrupted_sweep(tmp_path_factory) -> Path:
     """The population sweep, uninterrupted, under submitit_local."""
@@ -485,20 +540,24 @@ def test_submitit_local_population_jobs_killed_or_preempted_resume(pop_uninterru
     The preempted job is requeued by submitit and resumes from its seeds' checkpoints while the sweep goes
     on; the killed one makes the sweep fail, and the same sweep launched again resumes it.
     """
-    sweep_dir = tmp_path / "multirun"
-    killed, preempted = sweep_dir / "rpf_seeds0-1", sweep_dir / "dqn_seeds0-1"
-    driver = start_sweep(sweep_dir, *SUBMITIT, base=POP_SWEEP)
-    try:
-        wait_for(lambda: all(population_checkpointed(sweep_dir / p) for p in POPS) or driver.poll() is not None,
-                 what="a first checkpoint of every population")
-        assert driver.poll() is None, "the sweep ended before its first checkpoints"
-        kill, preempt = _submitit_task(sweep_dir, agent="rpf"), _submitit_task(sweep_dir, agent="dqn")
-        signal_between_checkpoints([killed, preempted], (kill, signal.SIGKILL), (preempt, signal.SIGUSR2))
-        assert driver.wait(timeout=300) != 0  # the sweep reports the lost job ...
-    finally:
-        if driver.poll() is None:
-            os.killpg(driver.pid, signal.SIGKILL)
-    assert_nothing_left(str(sweep_dir), timeout=300)  # ... and the requeued one finishes by itself
+    for sweep_dir in attempts(tmp_path):
+        killed, preempted = sweep_dir / "rpf_seeds0-1", sweep_dir / "dqn_seeds0-1"
+        driver = start_sweep(sweep_dir, *SUBMITIT, base=POP_SWEEP)
+        try:
+            wait_for(lambda: all(population_checkpointed(sweep_dir / p) for p in POPS)
+                     or driver.poll() is not None, what="a first checkpoint of every population")
+            assert driver.poll() is None, "the sweep ended before its first checkpoints"
+            kill, preempt = _submitit_task(sweep_dir, agent="rpf"), _submitit_task(sweep_dir, agent="dqn")
+            interrupted = signal_mid_run({kill: signal.SIGKILL, preempt: signal.SIGUSR2},
+                                         [pop / m for pop in (killed, preempted) for m in POPS[pop.name]])
+            rc = driver.wait(timeout=300)
+        finally:
+            if driver.poll() is None:
+                os.killpg(driver.pid, signal.SIGKILL)
+        assert_nothing_left(str(sweep_dir), timeout=300)  # the requeued job finishes by itself
+        if interrupted:
+            break
+    assert rc != 0  # the sweep reports the lost job
     [at] = resumed_at(preempted)  # one requeue, from the population's checkpoints
     assert 0 < at < TOTAL
     job_log = next(p for p in (sweep_dir / ".submitit").glob("*/*_0_log.out") if "Requeued job" in p.read_text())
@@ -522,22 +581,24 @@ def test_ray_population_job_whose_worker_is_killed_is_retried_and_resumes(ray_in
                                                                           no_ray_left, tmp_path):
     """A Ray worker running a population killed mid-run: Ray retries the task, which resumes every seed from
     its checkpoint. One CPU for the cluster, so the populations run one after the other."""
-    sweep_dir = tmp_path / "multirun"
     args = [*ray_local(num_cpus=1), "+hydra.launcher.ray.remote.max_retries=1"]
-    driver = start_sweep(sweep_dir, *args, base=POP_SWEEP)
-    try:
-        wait_for(lambda: any(population_checkpointed(sweep_dir / p) for p in POPS) or driver.poll() is not None,
-                 what="a first checkpoint")
-        assert driver.poll() is None
-        [killed] = [sweep_dir / p for p in POPS if population_checkpointed(sweep_dir / p)]
-        [worker] = [p for p, c in processes().items() if c.startswith("ray::_run_job")]
-        signal_between_checkpoints([killed], (worker, signal.SIGKILL))
-        rc = driver.wait(timeout=300)
-    finally:
-        if driver.poll() is None:
-            os.killpg(driver.pid, signal.SIGTERM)
-            driver.wait(60)
-    assert rc == 0, (sweep_dir.parent / "multirun.driver.log").read_text()[-3000:]
+    for sweep_dir in attempts(tmp_path):
+        driver = start_sweep(sweep_dir, *args, base=POP_SWEEP)
+        try:
+            wait_for(lambda: any(population_checkpointed(sweep_dir / p) for p in POPS)
+                     or driver.poll() is not None, what="a first checkpoint")
+            assert driver.poll() is None
+            [killed] = [sweep_dir / p for p in POPS if population_checkpointed(sweep_dir / p)]
+            [worker] = [p for p, c in processes().items() if c.startswith("ray::_run_job")]
+            killed_mid_run = signal_mid_run({worker: signal.SIGKILL}, [killed / m for m in POPS[killed.name]])
+            rc = driver.wait(timeout=300)
+        finally:
+            if driver.poll() is None:
+                os.killpg(driver.pid, signal.SIGTERM)
+                driver.wait(60)
+        if killed_mid_run:
+            break
+    assert rc == 0, driver_log(sweep_dir)
     assert subdirs(sweep_dir) == sorted(POPS)
     [at] = resumed_at(killed)
     assert 0 < at < TOTAL
