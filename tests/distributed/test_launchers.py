@@ -30,6 +30,8 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -199,6 +201,42 @@ def attempts(tmp_path: Path, tries: int = 3):
     pytest.fail(f"in {tries} tries, the jobs finished training before they could be interrupted")
 
 
+@dataclass
+class Interrupted:
+    """A sweep whose jobs were signalled mid-run (``interrupted_sweep``)."""
+
+    sweep_dir: Path
+    rc: int  # the sweep driver's exit code
+    pids: list[int]  # the processes signalled
+    runs: list[Path]  # the run folders that were mid-run when the signals were sent
+
+
+def interrupted_sweep(tmp_path: Path, *args: str, base: list[str] = SWEEP, ready: Callable[[Path], bool],
+                      targets: Callable[[Path], tuple[dict[int, int], list[Path]]],
+                      stop: int = signal.SIGKILL) -> Interrupted:
+    """Launch the sweep (``start_sweep``); once ``ready(sweep_dir)``, send ``targets(sweep_dir)`` — a
+    ``({pid: signal}, runs)`` pair — through ``signal_mid_run``, and wait for the sweep to end. Runs it again
+    in a new folder (``attempts``) when the jobs had finished training before they could be signalled.
+
+    If anything fails, the driver's process group gets ``stop``; nothing of the sweep outlives it.
+    """
+    for sweep_dir in attempts(tmp_path):
+        driver = start_sweep(sweep_dir, *args, base=base)
+        try:
+            wait_for(lambda: ready(sweep_dir) or driver.poll() is not None, what="the jobs' first checkpoints")
+            assert driver.poll() is None, "the sweep ended before its jobs' first checkpoints"
+            signals, runs = targets(sweep_dir)
+            mid_run = signal_mid_run(signals, runs)
+            rc = driver.wait(timeout=300)
+        finally:
+            if driver.poll() is None:
+                os.killpg(driver.pid, stop)
+                driver.wait(60)
+        assert_nothing_left(str(sweep_dir), timeout=300)  # e.g. a requeued job finishes by itself
+        if mid_run:
+            return Interrupted(sweep_dir, rc, list(signals), runs)
+
+
 def ray_processes() -> set[int]:
     return {p for p, c in processes().items() if "ray::" in c or "/ray/" in c or "raylet" in c}
 
@@ -279,28 +317,12 @@ def _submitit_task(sweep_dir: Path, seed: int | None = None, agent: str | None =
     raise LookupError(f"no running job for {key}")
 
 
-def _start_and_wait_for_a_checkpoint(sweep_dir: Path, *args: str) -> subprocess.Popen:
-    driver = start_sweep(sweep_dir, *args)
-    wait_for(lambda: has_checkpoint(sweep_dir / RUNS[0]) or driver.poll() is not None, what="a first checkpoint")
-    assert driver.poll() is None, "the sweep ended before its first checkpoint"
-    return driver
-
-
 def test_submitit_local_job_killed_mid_run_resumes_when_the_sweep_is_launched_again(uninterrupted, tmp_path):
-    for sweep_dir in attempts(tmp_path):
-        driver = _start_and_wait_for_a_checkpoint(sweep_dir, *SUBMITIT)
-        try:
-            # the job of seed 0 dies (OOM killer, node loss)
-            killed_mid_run = signal_mid_run({_submitit_task(sweep_dir, SEEDS[0]): signal.SIGKILL},
-                                            [sweep_dir / RUNS[0]])
-            rc = driver.wait(timeout=300)
-        finally:
-            if driver.poll() is None:
-                os.killpg(driver.pid, signal.SIGKILL)
-        assert_nothing_left(str(sweep_dir), timeout=300)  # the other job finishes by itself
-        if killed_mid_run:
-            break
-    assert rc != 0  # the sweep reports the lost job
+    # the job of seed 0 dies (OOM killer, node loss); the other job finishes by itself
+    run = interrupted_sweep(tmp_path, *SUBMITIT, ready=lambda d: has_checkpoint(d / RUNS[0]),
+                            targets=lambda d: ({_submitit_task(d, SEEDS[0]): signal.SIGKILL}, [d / RUNS[0]]))
+    sweep_dir = run.sweep_dir
+    assert run.rc != 0  # the sweep reports the lost job
     killed, other = sweep_dir / RUNS[0], sweep_dir / RUNS[1]
     assert TOTAL not in steps_of(killed)  # killed mid-run
     assert steps_of(other) == STEPS  # the other job was not disturbed
@@ -319,18 +341,10 @@ def test_submitit_local_preempted_job_is_requeued_and_resumes(uninterrupted, tmp
     controller starts it again) and, with ``training.resume=true``, the new job continues from the run
     folder's last checkpoint. The sweep itself never notices: it ends normally with every run complete.
     """
-    for sweep_dir in attempts(tmp_path):
-        driver = _start_and_wait_for_a_checkpoint(sweep_dir, *SUBMITIT)
-        try:
-            task = _submitit_task(sweep_dir, SEEDS[0])
-            preempted_mid_run = signal_mid_run({task: signal.SIGUSR2}, [sweep_dir / RUNS[0]])
-            proc_rc = driver.wait(timeout=300)
-        finally:
-            if driver.poll() is None:
-                os.killpg(driver.pid, signal.SIGKILL)
-        if preempted_mid_run:
-            break
-    assert proc_rc == 0, driver_log(sweep_dir)
+    run = interrupted_sweep(tmp_path, *SUBMITIT, ready=lambda d: has_checkpoint(d / RUNS[0]),
+                            targets=lambda d: ({_submitit_task(d, SEEDS[0]): signal.SIGUSR2}, [d / RUNS[0]]))
+    sweep_dir, [task] = run.sweep_dir, run.pids
+    assert run.rc == 0, driver_log(sweep_dir)
     preempted = sweep_dir / RUNS[0]
     [at] = resumed_at(preempted)  # one requeue, which resumed from the checkpoint
     assert 0 < at < TOTAL
@@ -372,24 +386,16 @@ def test_ray_job_whose_worker_is_killed_is_retried_and_resumes(ray_installed, un
     One CPU for the whole cluster, so the jobs run one after the other and the one running when the
     first run folder gets its checkpoint is that run's.
     """
-    args = [*ray_local(num_cpus=1), "+hydra.launcher.ray.remote.max_retries=1"]
-    for sweep_dir in attempts(tmp_path):
-        driver = start_sweep(sweep_dir, *args)
-        try:
-            wait_for(lambda: any(has_checkpoint(sweep_dir / r) for r in RUNS) or driver.poll() is not None,
-                     what="a first checkpoint")
-            assert driver.poll() is None
-            [killed] = [sweep_dir / r for r in RUNS if has_checkpoint(sweep_dir / r)]
-            [worker] = [p for p, c in processes().items() if c.startswith("ray::_run_job")]
-            killed_mid_run = signal_mid_run({worker: signal.SIGKILL}, [killed])
-            rc = driver.wait(timeout=300)
-        finally:
-            if driver.poll() is None:
-                os.killpg(driver.pid, signal.SIGTERM)
-                driver.wait(60)
-        if killed_mid_run:
-            break
-    assert rc == 0, driver_log(sweep_dir)
+    def worker_and_its_run(d: Path):
+        [killed] = [d / r for r in RUNS if has_checkpoint(d / r)]
+        [worker] = [p for p, c in processes().items() if c.startswith("ray::_run_job")]
+        return {worker: signal.SIGKILL}, [killed]
+
+    run = interrupted_sweep(tmp_path, *ray_local(num_cpus=1), "+hydra.launcher.ray.remote.max_retries=1",
+                            ready=lambda d: any(has_checkpoint(d / r) for r in RUNS), targets=worker_and_its_run,
+                            stop=signal.SIGTERM)
+    sweep_dir, [killed] = run.sweep_dir, run.runs
+    assert run.rc == 0, driver_log(sweep_dir)
     [at] = resumed_at(killed)
     assert 0 < at < TOTAL
     for run in RUNS:
@@ -540,24 +546,15 @@ def test_submitit_local_population_jobs_killed_or_preempted_resume(pop_uninterru
     The preempted job is requeued by submitit and resumes from its seeds' checkpoints while the sweep goes
     on; the killed one makes the sweep fail, and the same sweep launched again resumes it.
     """
-    for sweep_dir in attempts(tmp_path):
-        killed, preempted = sweep_dir / "rpf_seeds0-1", sweep_dir / "dqn_seeds0-1"
-        driver = start_sweep(sweep_dir, *SUBMITIT, base=POP_SWEEP)
-        try:
-            wait_for(lambda: all(population_checkpointed(sweep_dir / p) for p in POPS)
-                     or driver.poll() is not None, what="a first checkpoint of every population")
-            assert driver.poll() is None, "the sweep ended before its first checkpoints"
-            kill, preempt = _submitit_task(sweep_dir, agent="rpf"), _submitit_task(sweep_dir, agent="dqn")
-            interrupted = signal_mid_run({kill: signal.SIGKILL, preempt: signal.SIGUSR2},
-                                         [pop / m for pop in (killed, preempted) for m in POPS[pop.name]])
-            rc = driver.wait(timeout=300)
-        finally:
-            if driver.poll() is None:
-                os.killpg(driver.pid, signal.SIGKILL)
-        assert_nothing_left(str(sweep_dir), timeout=300)  # the requeued job finishes by itself
-        if interrupted:
-            break
-    assert rc != 0  # the sweep reports the lost job
+    def both_jobs(d: Path):
+        kill, preempt = _submitit_task(d, agent="rpf"), _submitit_task(d, agent="dqn")
+        return {kill: signal.SIGKILL, preempt: signal.SIGUSR2}, [d / m for m in MEMBERS]
+
+    run = interrupted_sweep(tmp_path, *SUBMITIT, base=POP_SWEEP, targets=both_jobs,
+                            ready=lambda d: all(population_checkpointed(d / p) for p in POPS))
+    sweep_dir = run.sweep_dir
+    killed, preempted = sweep_dir / "rpf_seeds0-1", sweep_dir / "dqn_seeds0-1"
+    assert run.rc != 0  # the sweep reports the lost job (the requeued one finished by itself)
     [at] = resumed_at(preempted)  # one requeue, from the population's checkpoints
     assert 0 < at < TOTAL
     job_log = next(p for p in (sweep_dir / ".submitit").glob("*/*_0_log.out") if "Requeued job" in p.read_text())
@@ -581,24 +578,16 @@ def test_ray_population_job_whose_worker_is_killed_is_retried_and_resumes(ray_in
                                                                           no_ray_left, tmp_path):
     """A Ray worker running a population killed mid-run: Ray retries the task, which resumes every seed from
     its checkpoint. One CPU for the cluster, so the populations run one after the other."""
-    args = [*ray_local(num_cpus=1), "+hydra.launcher.ray.remote.max_retries=1"]
-    for sweep_dir in attempts(tmp_path):
-        driver = start_sweep(sweep_dir, *args, base=POP_SWEEP)
-        try:
-            wait_for(lambda: any(population_checkpointed(sweep_dir / p) for p in POPS)
-                     or driver.poll() is not None, what="a first checkpoint")
-            assert driver.poll() is None
-            [killed] = [sweep_dir / p for p in POPS if population_checkpointed(sweep_dir / p)]
-            [worker] = [p for p, c in processes().items() if c.startswith("ray::_run_job")]
-            killed_mid_run = signal_mid_run({worker: signal.SIGKILL}, [killed / m for m in POPS[killed.name]])
-            rc = driver.wait(timeout=300)
-        finally:
-            if driver.poll() is None:
-                os.killpg(driver.pid, signal.SIGTERM)
-                driver.wait(60)
-        if killed_mid_run:
-            break
-    assert rc == 0, driver_log(sweep_dir)
+    def worker_and_its_population(d: Path):
+        [killed] = [d / p for p in POPS if population_checkpointed(d / p)]
+        [worker] = [p for p, c in processes().items() if c.startswith("ray::_run_job")]
+        return {worker: signal.SIGKILL}, [killed / m for m in POPS[killed.name]]
+
+    run = interrupted_sweep(tmp_path, *ray_local(num_cpus=1), "+hydra.launcher.ray.remote.max_retries=1",
+                            base=POP_SWEEP, targets=worker_and_its_population, stop=signal.SIGTERM,
+                            ready=lambda d: any(population_checkpointed(d / p) for p in POPS))
+    sweep_dir, killed = run.sweep_dir, run.runs[0].parent
+    assert run.rc == 0, driver_log(sweep_dir)
     assert subdirs(sweep_dir) == sorted(POPS)
     [at] = resumed_at(killed)
     assert 0 < at < TOTAL
