@@ -188,25 +188,23 @@ def test_a_resume_under_another_checkpoint_interval_ends_as_the_uninterrupted_ru
 
 
 def test_a_moved_run_folder_resumes_its_logs_in_place(stopped_run, uninterrupted_run, tmp_path):
-    full = uninterrupted_run
     moved = tmp_path / "moved" / "rpf_seed3"
     shutil.copytree(stopped_run, moved)  # the original stays where it was: nothing may be written there
     before = {p: p.stat().st_mtime_ns for p in stopped_run.rglob("*")}
     train(compose(TINY + ["seed=3"]), run_dir=moved)
     assert {p: p.stat().st_mtime_ns for p in stopped_run.rglob("*")} == before
-    assert (moved / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()
-    assert _scalar_logs(moved)["eval/return"] == _scalar_logs(full)["eval/return"]
+    assert (moved / "metrics.csv").read_bytes() == (uninterrupted_run / "metrics.csv").read_bytes()
+    assert _scalar_logs(moved)["eval/return"] == _scalar_logs(uninterrupted_run)["eval/return"]
 
 
 def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_one(stopped_run, uninterrupted_run, tmp_path):
-    full = uninterrupted_run
     run = tmp_path / "rpf_seed3"
     shutil.copytree(stopped_run, run)
     obs = run / "checkpoint" / "step_000000000400" / "replay" / "storage" / "observation.memmap"
     obs.write_bytes(b"\0" * obs.stat().st_size)  # zeroed: same size, wrong content
     with pytest.warns(RuntimeWarning, match=r"observation\.memmap has changed.*resuming from .*step_000000000200"):
         train(compose(TINY + ["seed=3"]), run_dir=run)
-    assert (run / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()
+    assert (run / "metrics.csv").read_bytes() == (uninterrupted_run / "metrics.csv").read_bytes()
 
 
 def test_a_second_run_in_a_busy_folder_refuses_at_once(tmp_path):
