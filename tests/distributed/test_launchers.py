@@ -7,7 +7,9 @@ Every test runs the same 2-seed debug sweep (``training=debug`` with 1000 steps,
 stopped between its first checkpoint at step 200 and its end) and compares each run's ``metrics.csv``
 byte for byte with the one of an uninterrupted sweep (the ``uninterrupted`` fixture: the same sweep under
 ``submitit_local``): the same config and seed give the same numbers whatever launched the job and
-however often it was killed, preempted or relaunched.
+however often it was killed, preempted or relaunched. A test signals a job only while it is provably
+still training (``signal_mid_run``: held by SIGSTOP while checked) and runs the scenario again when the job
+had finished first (``interrupted_sweep``).
 
 Populations (``training.seeds=[0,1]``, one population per job: ``-m agent=rpf,dqn training.seeds=[0,1]``,
 2 jobs) are tested the same way against an uninterrupted population sweep, itself compared with the seeds
