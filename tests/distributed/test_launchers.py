@@ -121,6 +121,11 @@ def writing_checkpoint(run: Path) -> bool:
     return any((run / "checkpoint").glob(".tmp-*"))
 
 
+def checkpointed(run: Path) -> bool:
+    """The run has a checkpoint and is not writing another."""
+    return has_checkpoint(run) and not writing_checkpoint(run)
+
+
 def processes() -> dict[int, str]:
     """pid -> command line of every process of this user."""
     out = {}
@@ -183,7 +188,7 @@ def signal_mid_run(signals: dict[int, int], runs: list[Path]) -> bool:
             wait_for(lambda: all(_state(p) in "TtZX" for p in signals), timeout=30, what="the jobs to stop")
             if any(_state(p) in "ZX" for p in signals) or any(TOTAL in steps_of(r) for r in runs):
                 return False
-            if all(has_checkpoint(r) and not writing_checkpoint(r) for r in runs):
+            if all(checkpointed(r) for r in runs):
                 for pid, sig in signals.items():
                     os.kill(pid, sig)
                 return True
@@ -192,15 +197,6 @@ def signal_mid_run(signals: dict[int, int], runs: list[Path]) -> bool:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGCONT)
         time.sleep(0.05)
-
-
-def attempts(tmp_path: Path, tries: int = 3):
-    """Sweep folders for up to ``tries`` runs of a scenario that interrupts jobs mid-run: the test breaks out
-    of its loop once ``signal_mid_run`` could signal them; if no try could (every job had finished training
-    before the test caught it, e.g. on a stalled machine), the test fails."""
-    for k in range(tries):
-        yield tmp_path / f"multirun{k}"
-    pytest.fail(f"in {tries} tries, the jobs finished training before they could be interrupted")
 
 
 @dataclass
@@ -215,14 +211,16 @@ class Interrupted:
 
 def interrupted_sweep(tmp_path: Path, *args: str, base: list[str] = SWEEP, ready: Callable[[Path], bool],
                       targets: Callable[[Path], tuple[dict[int, int], list[Path]]],
-                      stop: int = signal.SIGKILL) -> Interrupted:
+                      stop: int = signal.SIGKILL, tries: int = 3) -> Interrupted:
     """Launch the sweep (``start_sweep``); once ``ready(sweep_dir)``, send ``targets(sweep_dir)`` — a
     ``({pid: signal}, runs)`` pair — through ``signal_mid_run``, and wait for the sweep to end. Runs it again
-    in a new folder (``attempts``) when the jobs had finished training before they could be signalled.
+    in a new folder (``tries`` in all) when the jobs had finished training before they could be signalled,
+    e.g. on a stalled machine; fails the test if they always had.
 
     If anything fails, the driver's process group gets ``stop``; nothing of the sweep outlives it.
     """
-    for sweep_dir in attempts(tmp_path):
+    for k in range(tries):
+        sweep_dir = tmp_path / f"multirun{k}"
         driver = start_sweep(sweep_dir, *args, base=base)
         try:
             wait_for(lambda: ready(sweep_dir) or driver.poll() is not None, what="the jobs' first checkpoints")
@@ -237,6 +235,7 @@ def interrupted_sweep(tmp_path: Path, *args: str, base: list[str] = SWEEP, ready
         assert_nothing_left(str(sweep_dir), timeout=300)  # e.g. a requeued job finishes by itself
         if mid_run:
             return Interrupted(sweep_dir, rc, list(signals), runs)
+    pytest.fail(f"in {tries} tries, the jobs finished training before they could be interrupted")
 
 
 def ray_processes() -> set[int]:
@@ -497,7 +496,7 @@ def subdirs(path: Path) -> list[str]:
 
 def population_checkpointed(pop: Path) -> bool:
     """Every seed of the population has a checkpoint, and none is being written."""
-    return all(has_checkpoint(pop / m) and not writing_checkpoint(pop / m) for m in POPS[pop.name])
+    return all(checkpointed(pop / m) for m in POPS[pop.name])
 
 
 @pytest.fixture(scope="module")
