@@ -257,7 +257,12 @@ def _collision_tally(records: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _steps_text(step: float) -> str:
+def steps_label(step: float) -> str:
+    """A step count as the milestones, reports and READMEs label it.
+
+    >>> steps_label(800_000), steps_label(1_350_000), steps_label(3e6)
+    ('800k', '1.35M', '3M')
+    """
     return f"{step / 1e6:g}M" if step >= 1e6 else f"{step / 1e3:g}k"
 
 
@@ -308,7 +313,7 @@ def claims_report(out_dir: str | Path) -> str:
     steps = summary["scale"]["steps"]
 
     def first_success(agent: str) -> str:
-        firsts = [next((_steps_text(st) for st, sr, _ in curves[agent, s] if sr >= 0.9), "never") for s in seeds[agent]]
+        firsts = [next((steps_label(st) for st, sr, _ in curves[agent, s] if sr >= 0.9), "never") for s in seeds[agent]]
         return ", ".join(firsts)
 
     def late_return(agent: str) -> str:
@@ -342,7 +347,7 @@ def claims_report(out_dir: str | Path) -> str:
     rows = [
         ("1", "RPF learns faster and reaches a higher return than DQN",
          f"first test success ≥ 0.9 per seed: RPF {first_success('rpf')}; DQN {first_success('dqn')}. Mean test "
-         f"return over the evaluations from {_steps_text(steps / 2)} on: RPF {late_return('rpf')}, DQN "
+         f"return over the evaluations from {steps_label(steps / 2)} on: RPF {late_return('rpf')}, DQN "
          f"{late_return('dqn')}. Final: return {_pm(ind['rpf']['return'])} vs {_pm(ind['dqn']['return'])}, success "
          f"{_pm(ind['rpf']['success_rate'])} vs {_pm(ind['dqn']['success_rate'])}, collisions "
          f"{_pm(ind['rpf']['collision_rate'], 3)} vs {_pm(ind['dqn']['collision_rate'], 3)}, time-outs "
@@ -365,7 +370,7 @@ def claims_report(out_dir: str | Path) -> str:
         ("5", "fallback use grows with the speed of the others",
          f"episodes with a_safe at c_v^safe = 0.2: {fallback}"),
     ]
-    head = (f"| # | the paper (Sect. IV) | measured here ({_steps_text(steps)} steps, "
+    head = (f"| # | the paper (Sect. IV) | measured here ({steps_label(steps)} steps, "
             f"{summary['scale']['seeds']} seeds) |\n|---|---|---|\n")
     table = head + "".join(f"| {n} | {claim} | {measured} |\n" for n, claim, measured in rows)
     by_speed = beyond.get("auc_ood_vs_in_distribution_by_speed", {})
@@ -433,7 +438,7 @@ def results_tables(out_dir: str | Path) -> str:
     summary = json.loads((out_dir / "summary.json").read_text())
     per_seed = _read_per_seed(out_dir)
     ind, ood = summary["in_distribution"], summary["ood"]
-    scale = f"{_steps_text(summary['scale']['steps'])} steps, {summary['scale']['seeds']} seeds"
+    scale = f"{steps_label(summary['scale']['steps'])} steps, {summary['scale']['seeds']} seeds"
     lines = [f"| in distribution ({scale}; the fixed test episodes) | success | collisions | time-outs | return "
              "| episodes with a_safe |", "|---|---|---|---|---|---|"]
     for variant in VARIANTS:
@@ -459,4 +464,4 @@ def results_tables(out_dir: str | Path) -> str:
 
 
 __all__ = ["VARIANTS", "VARIANT_LABELS", "agent_step", "claims_report", "evaluate_runs", "find_runs", "results_tables",
-           "summarize"]
+           "steps_label", "summarize"]

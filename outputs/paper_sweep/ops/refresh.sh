@@ -16,7 +16,7 @@ PY
 R=$(tail -n 1 $P/metrics_rpf_seed0.csv | cut -d, -f1); D=$(tail -n 1 $P/metrics_dqn_seed0.csv | cut -d, -f1)
 .venv/bin/python - "$R" "$D" "$(date -u +%H:%M)" README.md outputs/paper_sweep/README.md outputs/paper_sweep/run3/README.md <<'PY'
 import re, sys  # the "RPF's to Nk steps, DQN's to Mk, at HH:MM UTC" statements: the steps evaluated so far
-from rpf_torchrl.reproduce import _steps_text as k  # the milestones' step labels: 800k, 1.35M
+from rpf_torchrl.reproduce import steps_label as k  # the milestones' step labels: 800k, 1.35M
 r, d, t, *paths = sys.argv[1:]
 for p in paths:
     s = open(p).read()
