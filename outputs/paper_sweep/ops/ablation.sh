@@ -10,7 +10,10 @@
 #   egreedy: epsilon-greedy exploration (1 -> 0.05) instead of Thompson sampling of a member per episode.
 # Re-running resumes each from its checkpoint (a finished one only re-reads its checkpoint and returns).
 C=${1:-f579f4d}; W=/work/frozen/$C; A=/work/runs/ablation
-while pgrep -f "hydra.run.dir=/work/runs/paper_sweep/" >/dev/null; do sleep 60; done
+# The sweep has ended when none of its processes runs at two looks 2 min apart: split_rpf.sh stops RPF's population
+# and starts its two halves a few seconds later, and one look could fall in between.
+running() { pgrep -f "hydra.run.dir=/work/runs/paper_sweep/" >/dev/null; }
+while running || { sleep 120; running; }; do sleep 60; done
 mkdir -p $A/logs; cd $W
 run() {  # name overrides...
   local n=$1; shift
