@@ -4,6 +4,13 @@
 # the stop-point comparison and the value calibration of the 3M agents. Commit after reading them.
 set -e
 have() { [ $(ls -d /work/runs/paper_snap/$1/$2_seeds*/$2_seed* 2>/dev/null | wc -l) -ge 5 ]; }
+# RPF's [3,4] half ends about an hour before [0,1,2] (split_rpf.sh: ~16 against ~19 ms a step): evaluate DQN's and
+# those two seeds' 3M agents on the core it frees (milestone.sh skips the evaluated ones when it runs again below).
+n=$(ls -d /work/runs/paper_snap/3000000/rpf_seeds*/rpf_seed* 2>/dev/null | wc -l)
+if [ $n -lt 5 ] && [ ! -e /work/runs/milestone_eval/3M/rpf_seed0/evaluation.json ]; then
+  until have 3000000 dqn && [ $(ls -d /work/runs/paper_snap/3000000/rpf_seeds*/rpf_seed* 2>/dev/null | wc -l) -ge 2 ]; do sleep 60; done
+  $(dirname "$(readlink -f "$0")")/milestone.sh 3000000 3M > /work/runs/paper_snap/milestone_3M_early.log 2>&1 || true  # a failure here leaves it to the call below
+fi
 until have 3000000 rpf && have 3000000 dqn; do sleep 60; done; sleep 30
 $(dirname "$(readlink -f "$0")")/milestone.sh 3000000 3M > /work/runs/paper_snap/milestone_3M.log 2>&1
 E=/work/runs/milestone_eval/3M; cd /work/main; PY="nice -n 5 env OMP_NUM_THREADS=1 .venv/bin/python"
