@@ -4,7 +4,7 @@
 # the stop-point comparison and the value calibration of the 3M agents. Commit after reading them.
 set -e
 have() { [ $(ls -d /work/runs/paper_snap/$1/$2_seeds*/$2_seed* 2>/dev/null | wc -l) -ge 5 ]; }
-# RPF's [3,4] half ends about an hour before [0,1,2] (split_rpf.sh: ~16 against ~19 ms a step): evaluate DQN's and
+# RPF's [3,4] half ends about an hour before [0,1,2] (measured after the split: ~70 against ~59 steps/s): evaluate DQN's and
 # those two seeds' 3M agents on the core it frees (milestone.sh skips the evaluated ones when it runs again below).
 n=$(ls -d /work/runs/paper_snap/3000000/rpf_seeds*/rpf_seed* 2>/dev/null | wc -l)
 if [ $n -lt 5 ] && [ ! -e /work/runs/milestone_eval/3M/rpf_seed0/evaluation.json ]; then
