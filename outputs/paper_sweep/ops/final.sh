@@ -3,12 +3,12 @@
 # summarise into outputs/paper_sweep/run3/3M and into outputs/paper (with the seed-0 agents), the claims report,
 # the stop-point comparison and the value calibration of the 3M agents. Commit after reading them.
 set -e
-have() { [ $(ls -d /work/runs/paper_snap/$1/$2_seeds*/$2_seed* 2>/dev/null | wc -l) -ge 5 ]; }
+snaps() { ls -d /work/runs/paper_snap/$1/$2_seeds*/$2_seed* 2>/dev/null | wc -l; }  # step agent: its seeds snapshotted there
+have() { [ $(snaps $1 $2) -ge 5 ]; }
 # RPF's [3,4] half ends about an hour before [0,1,2] (measured after the split: ~70 against ~59 steps/s): evaluate DQN's and
 # those two seeds' 3M agents on the core it frees (milestone.sh skips the evaluated ones when it runs again below).
-n=$(ls -d /work/runs/paper_snap/3000000/rpf_seeds*/rpf_seed* 2>/dev/null | wc -l)
-if [ $n -lt 5 ] && [ ! -e /work/runs/milestone_eval/3M/rpf_seed0/evaluation.json ]; then
-  until have 3000000 dqn && [ $(ls -d /work/runs/paper_snap/3000000/rpf_seeds*/rpf_seed* 2>/dev/null | wc -l) -ge 2 ]; do sleep 60; done
+if ! have 3000000 rpf; then
+  until have 3000000 dqn && [ $(snaps 3000000 rpf) -ge 2 ]; do sleep 60; done
   $(dirname "$(readlink -f "$0")")/milestone.sh 3000000 3M > /work/runs/paper_snap/milestone_3M_early.log 2>&1 || true  # a failure here leaves it to the call below
 fi
 until have 3000000 rpf && have 3000000 dqn; do sleep 60; done; sleep 30
