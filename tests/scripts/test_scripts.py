@@ -213,7 +213,10 @@ def test_reproduce_report_writes_claims_md_or_names_the_missing_file(tmp_path, c
     table = (tmp_path / "claims.md").read_text()
     assert table == capsys.readouterr().out
     claims = claims_report(tmp_path)
-    assert claims.count("\n") == 14 and table == claims + "\n" + results_tables(tmp_path)
+    # the five claims under a header, a blank line, then the seven rows beyond the paper under theirs (the shipped
+    # summary has the situation, tail and calibration figures that older summaries lack)
+    assert claims.count("\n") == 2 + 5 + 1 + 2 + 7 and table == claims + "\n" + results_tables(tmp_path)
+    assert "| where the ego was at the decisions" in claims and "| value calibration:" in claims
     assert "RPF learns faster" in table and "fallback use grows" in table
     assert "\n| in distribution (" in table and "\n| out of distribution: set speed" in table  # results_tables
 
