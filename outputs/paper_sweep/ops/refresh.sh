@@ -22,7 +22,7 @@ for p in paths:
     s = open(p).read()
     s2, n = re.subn(r"(RPF's to )\S+( steps, DQN's to )[^,\s]+(,?\s+(?:> )?at )\d\d:\d\d( UTC)",
                 lambda m: m[1] + k(int(r)) + m[2] + k(int(d)) + m[3] + t + m[4], s)
-    assert n == 1, f"{p}: {n} statements, not one"
+    assert n <= 1, f"{p}: {n} statements, not one"  # none once the sweep has ended and the READMEs say so
     open(p, "w").write(s2)
 PY
 echo "run 3 to $R (RPF), $D (DQN)"
