@@ -2,6 +2,7 @@
 evaluations they summarise, and reject bad input."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,15 +13,15 @@ PAPER = ROOT / "outputs" / "paper"
 
 def _run(args):
     return subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=300,
-                          env={"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"})
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
 def test_gated_spread_counts_the_summary_collisions():
     proc = _run(["outputs/paper_sweep/gated_spread.py", str(PAPER / "evaluations")])
     assert proc.returncode == 0, proc.stderr
     ind = json.loads((PAPER / "summary.json").read_text())["beyond_paper"]["gated_collisions"]["gated"]
-    n_plain = sum(round(json.loads(f.read_text())["in_distribution"]["greedy"]["collision_rate"] * 100)
-                  for f in (PAPER / "evaluations").glob("rpf_seed*.json"))
+    runs = [json.loads(f.read_text()) for f in (PAPER / "evaluations").glob("rpf_seed*.json")]
+    n_plain = sum(round(d["in_distribution"]["greedy"]["collision_rate"] * d["num_episodes"]) for d in runs)
     assert f"none {n_plain} " in proc.stdout and f"0.2 {ind['collisions']} " in proc.stdout
     assert f"'0.2': {ind['collisions']}" in proc.stdout.splitlines()[-1]
 
