@@ -520,24 +520,40 @@ def render_episode(net: EnsembleQNetwork, cfg: Config, path: str | os.PathLike, 
 
 
 def write_results(result: dict[str, Any], out_dir: str | os.PathLike, stem: str = "evaluation") -> tuple[Path, Path]:
-    """Write the result as JSON and a flat CSV (one row per distribution x policy)."""
+    """Write the result as JSON and a flat CSV (one row per distribution x policy).
+
+    Each file is written beside itself and renamed into place, the CSV first: a write interrupted at any point
+    leaves the previous files whole (or none), never a truncated JSON that the next ``evaluate`` cannot parse.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     jpath, cpath = out_dir / f"{stem}.json", out_dir / f"{stem}.csv"
-    with open(jpath, "w") as f:
-        json.dump(result, f, indent=2)
     rows = []
     for name, m in result["in_distribution"].items():
         rows.append({"distribution": "in", "speed": "", "policy": name, **m})
     for v, row in result["ood"].items():
         for name, m in row.items():
             rows.append({"distribution": "ood", "speed": v, "policy": name, **m})
-    fields = list(rows[0])
-    with open(cpath, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
+
+    def write_csv(f):
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+
+    _write_replacing(cpath, write_csv, newline="")
+    _write_replacing(jpath, lambda f: json.dump(result, f, indent=2))
     return jpath, cpath
+
+
+def _write_replacing(path: Path, write, **open_kw) -> None:
+    """Write ``path`` through ``write(file)`` into a temporary file beside it, then rename it over ``path``."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with open(tmp, "w", **open_kw) as f:
+            write(f)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 __all__ = ["AgentFileError", "Episodes", "decision_hz", "max_decisions", "TestSet", "evaluate_agent", "load_agent",

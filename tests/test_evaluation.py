@@ -1,5 +1,6 @@
 """Per-decision records of a test set and the c_v split by the ego's motion."""
 
+import json
 import math
 from pathlib import Path
 
@@ -248,3 +249,26 @@ def test_an_action_hook_playing_a_masked_action_raises():
 
     with pytest.raises(ValueError, match="mask|action"):
         ts.run(EnsembleQNetwork(num_members=3), action_hook=masked)
+
+
+def test_write_results_interrupted_leaves_the_previous_files_whole(tmp_path, monkeypatch):
+    import rpf_torchrl.evaluation as ev
+
+    first = {"in_distribution": {"greedy": {"collision_rate": 0.1}}, "ood": {"10": {"greedy": {"collision_rate": 0.2}}}}
+    jpath, cpath = ev.write_results(first, tmp_path)
+    assert json.loads(jpath.read_text()) == first
+    assert cpath.read_text().splitlines() == ["distribution,speed,policy,collision_rate", "in,,greedy,0.1",
+                                              "ood,10,greedy,0.2"]
+    csv_before = cpath.read_text()
+
+    def dump_then_die(obj, f, **kw):  # a kill in the middle of the JSON: half of it written
+        f.write(json.dumps(obj, **kw)[:10])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ev.json, "dump", dump_then_die)
+    second = {**first, "in_distribution": {"greedy": {"collision_rate": 0.3}}}
+    with pytest.raises(KeyboardInterrupt):
+        ev.write_results(second, tmp_path)
+    assert json.loads(jpath.read_text()) == first  # the old JSON, whole
+    assert cpath.read_text() != csv_before  # the CSV (written first) is the new one
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["evaluation.csv", "evaluation.json"]  # no temporary left
