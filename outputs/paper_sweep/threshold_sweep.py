@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from rpf_torchrl.evaluation import TestSet, load_agent
+from rpf_torchrl.evaluation import TestSet, load_agent, read_agent_file
 
 p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 p.add_argument("out")
@@ -33,10 +33,11 @@ for a in map(Path, args.agents):
 rows = []
 for f in files:
     net, cfg = load_agent(f)
-    step = int(torch.load(f, map_location="cpu", weights_only=False)["step"])
+    step = int(read_agent_file(f)["step"])
     ts = TestSet(cfg.env, cfg.evaluation)
     plain = ts.run(net)
-    row = {"agent": str(f), "step": step, "none": {"collisions": int(plain.collision.sum())}}
+    row = {"agent": str(f), "step": step, "episodes": len(plain.collision),
+           "none": {"collisions": int(plain.collision.sum())}}
     for thr in args.cv_safe:
         eps = ts.run(net, cv_safe=thr)
         acc = eps.collision_account(plain, fallback_decel=cfg.env.fallback_max_decel)
@@ -47,8 +48,7 @@ for f in files:
     print(f"{f.parent.name} at {step:,}: none {row['none']['collisions']}, "
           + ", ".join(f"{t:g}: {row[f'{t:g}']['collisions']}" for t in args.cv_safe), flush=True)
 Path(args.out).write_text(json.dumps(rows, indent=1))
-n = len(rows)
-print(f"\n{n} agents x 100 test episodes: collisions without the criterion {sum(r['none']['collisions'] for r in rows)}")
+print(f"\n{len(rows)} agents, {sum(r['episodes'] for r in rows)} test episodes: collisions without the criterion {sum(r['none']['collisions'] for r in rows)}")
 for t in args.cv_safe:
     k = f"{t:g}"
     out = Counter()
