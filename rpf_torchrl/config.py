@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 from rpf_torchrl.envs.config import IntersectionConfig
 
 AGENTS = ("rpf", "dqn")
-INITS = ("torch", "xavier_normal")  # rpf_torchrl.modules.ensemble.INITS (checked equal in the tests)
+INITS = ("keras", "torch", "xavier_normal")  # rpf_torchrl.modules.ensemble.INITS (checked equal in the tests)
 EXPLORATIONS = ("thompson", "egreedy")
 LOGGERS = ("csv", "tensorboard", "none")
 
@@ -46,7 +46,7 @@ class NetworkConfig:
     ego_hidden: int = 16
     joint_hidden: int = 64
     dueling: bool = True
-    init: str = "xavier_normal"
+    init: str = "keras"  # the authors' Keras 2.3.1 init (EnsembleQNetwork's docstring)
 
     def __post_init__(self) -> None:
         _check(self.init in INITS, "agent.network.init", self.init, f"{INITS}")

@@ -502,7 +502,11 @@ class Trainer:
         rows = []
         for i, d in enumerate(self.dirs):
             net = self.net.agent(i)
-            metrics = self.test_set.evaluate(net, cv_safe=math.inf)
+            episodes = self.test_set.run(net, cv_safe=math.inf)
+            metrics = episodes.metrics(self.cfg.evaluation.cv_percentiles)
+            # value calibration at every evaluation, so that a runaway shows in metrics.csv as it happens
+            calibration = episodes.value_calibration(self.cfg.agent.gamma)
+            metrics.update({k: calibration[k] for k in ("q0_mean", "return0_mean", "share_q_above_1")})
             row = {"step": self.steps, **{f"eval/{k}": v for k, v in metrics.items()}}
             self.eval_rows[i].append(row)
             _write_csv_atomic(d / "metrics.csv", self.eval_rows[i])

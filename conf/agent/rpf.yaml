@@ -20,4 +20,4 @@ network:
   ego_hidden: 16           # ego dense layer
   joint_hidden: 64         # joint dense layer after concatenating ego and the 4 slots
   dueling: true            # dueling V + A head (mean advantage)
-  init: xavier_normal      # weight init of f and the prior: xavier_normal (the authors' code) or torch (nn.Linear's)
+  init: keras              # weight init of f and the prior: keras (the authors' Keras 2.3.1 code, exactly), xavier_normal (untruncated, dense fans; the pre-round-3 default) or torch (nn.Linear's)

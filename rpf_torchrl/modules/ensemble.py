@@ -32,6 +32,10 @@ from torch import Tensor, nn
 
 __all__ = [
     "INITS",
+    "LAYER_INITS",
+    "keras_fans",
+    "keras_glorot_normal_std",
+    "keras_glorot_uniform_limit",
     "slice_members",
     "EnsembleLinear",
     "EnsembleQNetwork",
@@ -42,8 +46,42 @@ __all__ = [
 from rpf_torchrl.layout import EGO_DIM, N_ACTIONS, SLOT_DIM  # noqa: E402  (the paper's layout, one place)
 from rpf_torchrl.layout import MAX_VEHICLES as N_SLOTS  # noqa: E402
 
-#: weight initialisations of :class:`EnsembleLinear` (see its docstring)
-INITS = ("torch", "xavier_normal")
+#: network-level weight initialisations of :class:`EnsembleQNetwork` (see its docstring)
+INITS = ("keras", "torch", "xavier_normal")
+#: layer-level weight initialisations of :class:`EnsembleLinear` (see its docstring); the network's
+#: ``"keras"`` maps to ``glorot_normal`` on hidden layers and ``glorot_uniform`` on the output layer
+LAYER_INITS = ("torch", "xavier_normal", "glorot_normal", "glorot_uniform")
+#: Keras 2.3.1's ``VarianceScaling`` divides the truncated normal's std by this (the std of a unit
+#: normal truncated at ±2), so that the truncated draw has the intended std
+KERAS_TRUNCATION_CORRECTION = 0.87962566103423978
+
+
+def keras_fans(in_features: int, out_features: int, receptive_field: int = 1) -> tuple[int, int]:
+    """Keras' ``_compute_fans`` for a layer seen as ``Dense`` (``receptive_field=1``) or as a ``Conv1D``
+    of kernel size ``receptive_field`` over ``in_features / receptive_field`` input channels with
+    ``out_features`` filters: ``fan_in = in_channels · rf = in_features``, ``fan_out = filters · rf``.
+
+    >>> keras_fans(6, 32, receptive_field=6)  # the first slot layer: Conv1D(32, kernel 6, stride 6)
+    (6, 192)
+    >>> keras_fans(80, 64)
+    (80, 64)
+    """
+    if in_features % receptive_field:
+        raise ValueError(f"in_features={in_features} is not a multiple of receptive_field={receptive_field}")
+    return in_features, out_features * receptive_field
+
+
+def keras_glorot_normal_std(fan_in: int, fan_out: int) -> tuple[float, float]:
+    """Keras 2.3.1 ``glorot_normal``: ``(std, bound)`` of the draw — the normal's std before truncation,
+    ``√(2/(fan_in+fan_out)) / 0.8796…``, and the truncation bound ``±2·std``; the truncated draw's own
+    std is then ``√(2/(fan_in+fan_out))``."""
+    std = math.sqrt(2.0 / (fan_in + fan_out)) / KERAS_TRUNCATION_CORRECTION
+    return std, 2.0 * std
+
+
+def keras_glorot_uniform_limit(fan_in: int, fan_out: int) -> float:
+    """Keras' ``glorot_uniform`` (its ``Dense`` default): ``U(-limit, limit)``, ``limit = √(6/(fan_in+fan_out))``."""
+    return math.sqrt(6.0 / (fan_in + fan_out))
 
 
 def _check_positive_int(name: str, value) -> int:
@@ -56,9 +94,19 @@ class EnsembleLinear(nn.Module):
     """``K`` independent linear layers evaluated in one :func:`torch.baddbmm`.
 
     ``weight`` is ``[K, in, out]`` and ``bias`` is ``[K, 1, out]``; each member is initialised
-    independently from the global torch RNG, by ``init``: ``"torch"`` like :class:`torch.nn.Linear`
-    (``U(-1/√in, 1/√in)`` for weight and bias), ``"xavier_normal"`` with Glorot-normal weights
-    (std ``√(2/(in+out))``) and zero biases (Keras' defaults, as in the authors' public code).
+    independently from the global torch RNG, by ``init``:
+
+    * ``"torch"``: like :class:`torch.nn.Linear` (``U(-1/√in, 1/√in)`` for weight and bias);
+    * ``"xavier_normal"``: an untruncated normal of std ``√(2/(in+out))`` with the layer's dense fans,
+      zero biases (``torch.nn.init.xavier_normal_``; the project's default before round 3, *not* what the
+      authors' Keras code gives);
+    * ``"glorot_normal"``: Keras 2.3.1's ``glorot_normal`` — a normal of std ``√(2/(fan_in+fan_out))/0.8796``
+      truncated at ±2 of that std (:func:`keras_glorot_normal_std`), zero biases;
+    * ``"glorot_uniform"``: Keras' ``glorot_uniform`` (the default of a Keras ``Dense`` that sets no
+      initializer), ``U(±√(6/(fan_in+fan_out)))``, zero biases.
+
+    For the two Keras inits the fans are Keras': ``receptive_field > 1`` makes the layer count as a
+    ``Conv1D`` of that kernel size (:func:`keras_fans`: ``fan_out = out · receptive_field``).
 
     With ``frozen=True`` the weights are registered as *buffers* (not parameters): they are saved in
     ``state_dict`` and moved by ``.to()``, but never returned by ``parameters()`` and so never reach an
@@ -81,15 +129,19 @@ class EnsembleLinear(nn.Module):
         *,
         frozen: bool = False,
         init: str = "torch",
+        receptive_field: int = 1,
         device=None,
         dtype=None,
     ) -> None:
         super().__init__()
-        if init not in INITS:
-            raise ValueError(f"init must be one of {INITS}, got {init!r}")
+        if init not in LAYER_INITS:
+            raise ValueError(f"init must be one of {LAYER_INITS}, got {init!r}")
         self.num_members = _check_positive_int("num_members", num_members)
         self.in_features = _check_positive_int("in_features", in_features)
         self.out_features = _check_positive_int("out_features", out_features)
+        _check_positive_int("receptive_field", receptive_field)
+        fan_in, fan_out = keras_fans(in_features, out_features, receptive_field)
+        self.init = init
         self.frozen = bool(frozen)
         factory = {"device": device, "dtype": dtype}
         weight = torch.empty(num_members, in_features, out_features, **factory)
@@ -99,8 +151,15 @@ class EnsembleLinear(nn.Module):
                 bound = 1.0 / math.sqrt(in_features)
                 weight.uniform_(-bound, bound)
                 bias.uniform_(-bound, bound)
-            else:  # Glorot/Xavier normal weights, zero biases (Keras' defaults, the authors' code)
-                weight.normal_(0.0, math.sqrt(2.0 / (in_features + out_features)))
+            else:
+                if init == "xavier_normal":  # untruncated, dense fans
+                    weight.normal_(0.0, math.sqrt(2.0 / (in_features + out_features)))
+                elif init == "glorot_normal":  # Keras 2.3.1: truncated at ±2 std, std corrected
+                    std, bound = keras_glorot_normal_std(fan_in, fan_out)
+                    nn.init.trunc_normal_(weight, 0.0, std, -bound, bound)
+                else:  # glorot_uniform
+                    limit = keras_glorot_uniform_limit(fan_in, fan_out)
+                    weight.uniform_(-limit, limit)
                 bias.zero_()
         if self.frozen:
             self.register_buffer("weight", weight)
@@ -122,6 +181,18 @@ class EnsembleLinear(nn.Module):
             f"num_members={self.num_members}, in_features={self.in_features}, "
             f"out_features={self.out_features}, frozen={self.frozen}"
         )
+
+
+def _layer_inits(init: str) -> tuple[str, str]:
+    """The network-level ``init`` as ``(hidden layers' init, output layer's init)`` of :class:`EnsembleLinear`:
+    ``"keras"`` is the authors' file (``glorot_normal`` set on every conv and hidden dense layer, the
+    output Dense left at Keras' default ``glorot_uniform``); ``"torch"`` and ``"xavier_normal"`` are one
+    init for every layer."""
+    if init == "keras":
+        return "glorot_normal", "glorot_uniform"
+    if init in ("torch", "xavier_normal"):
+        return init, init
+    raise ValueError(f"init must be one of {INITS}, got {init!r}")
 
 
 def _dueling_matrix(n_actions: int, dtype: torch.dtype, device: torch.device) -> Tensor:
@@ -252,16 +323,22 @@ class _EnsembleTrunk(_TrunkBase):
         self.n_slots = n_slots
         self.slot_dim = slot_dim
         self.dueling = dueling
+        hidden_init, head_init = _layer_inits(init)
         slot_layers = []
         width = slot_dim
-        for h in slot_hidden:
-            slot_layers.append(EnsembleLinear(K, width, h, frozen=frozen, init=init))
+        for i, h in enumerate(slot_hidden):
+            # The authors' first slot layer is a Conv1D of kernel = stride = slot_dim over one channel (the
+            # others' features as a sequence), the next ones Conv1Ds of kernel 1: Keras counts the first's
+            # fans with its receptive field (fan_out = h · slot_dim).
+            slot_layers.append(EnsembleLinear(K, width, h, frozen=frozen, init=hidden_init,
+                                              receptive_field=slot_dim if i == 0 else 1))
             width = h
         self.slot_layers = nn.ModuleList(slot_layers)
-        self.ego_layer = EnsembleLinear(K, ego_dim, ego_hidden, frozen=frozen, init=init)
-        self.joint_layer = EnsembleLinear(K, ego_hidden + n_slots * width, joint_hidden, frozen=frozen, init=init)
+        self.ego_layer = EnsembleLinear(K, ego_dim, ego_hidden, frozen=frozen, init=hidden_init)
+        self.joint_layer = EnsembleLinear(K, ego_hidden + n_slots * width, joint_hidden, frozen=frozen,
+                                          init=hidden_init)
         # One head matmul: column 0 is V(s) (dueling), the remaining n_actions columns are A(s, ·).
-        self.head = EnsembleLinear(K, joint_hidden, n_actions + int(dueling), frozen=frozen, init=init)
+        self.head = EnsembleLinear(K, joint_hidden, n_actions + int(dueling), frozen=frozen, init=head_init)
 
     def layers(self) -> list[EnsembleLinear]:
         """The layers in evaluation order: slot layers, ego layer, joint layer, head."""
@@ -297,10 +374,12 @@ class _EnsembleMLPTrunk(_TrunkBase):
         self.n_actions = n_actions
         self.dueling = dueling
         widths = [obs_dim, *num_cells]
+        hidden_init, head_init = _layer_inits(init)
         self.hidden = nn.ModuleList(
-            EnsembleLinear(num_members, a, b, frozen=frozen, init=init) for a, b in zip(widths[:-1], widths[1:])
+            EnsembleLinear(num_members, a, b, frozen=frozen, init=hidden_init)
+            for a, b in zip(widths[:-1], widths[1:])
         )
-        self.head = EnsembleLinear(num_members, widths[-1], n_actions + int(dueling), frozen=frozen, init=init)
+        self.head = EnsembleLinear(num_members, widths[-1], n_actions + int(dueling), frozen=frozen, init=head_init)
 
     def layers(self) -> list[EnsembleLinear]:
         """The layers in evaluation order: hidden layers, head."""
@@ -373,9 +452,16 @@ class EnsembleQNetwork(nn.Module):
         ego_hidden: width of the ego dense layer (16).
         joint_hidden: width of the joint dense layer (64).
         dueling: dueling head ``V + (A − mean_a A)`` (True).
-        init: ``"xavier_normal"`` (Glorot-normal weights, zero biases, as the authors' code; the default,
-            chosen by the comparison in ``outputs/init_comparison/``) or ``"torch"`` (``nn.Linear``'s
-            default), for ``f`` and the prior alike (see :class:`EnsembleLinear`).
+        init: for ``f`` and the prior alike (see :class:`EnsembleLinear`):
+
+            * ``"keras"`` (the default): what the authors' Keras 2.3.1 code gives
+              (carljohanhoel/BayesianRLForAutonomousDriving ``src/network_architecture.py``) —
+              ``glorot_normal`` (truncated at ±2σ, std corrected by 0.8796) on the slot, ego and joint
+              layers, with Keras' fans (the first slot layer is a ``Conv1D`` of kernel 6: fan_in 6,
+              fan_out 192), Keras' default ``glorot_uniform`` on the output (dueling) layer, zero biases;
+            * ``"xavier_normal"``: untruncated Glorot-normal with dense fans on every layer, zero biases —
+              the default before round 3, whose prior is ~2.3× wider than the authors';
+            * ``"torch"``: ``nn.Linear``'s default on every layer.
         num_cells, obs_dim: a plain ensemble MLP instead of the slot network — ``obs_dim`` inputs, hidden
             widths ``num_cells`` (TorchRL's ``MLP`` convention), ReLU, the same head; for any TorchRL task
             (e.g. ``obs_dim=4, n_actions=2, num_cells=[64, 64]`` for CartPole). The prior has the same
@@ -417,7 +503,7 @@ class EnsembleQNetwork(nn.Module):
         ego_hidden: int = 16,
         joint_hidden: int = 64,
         dueling: bool = True,
-        init: str = "xavier_normal",
+        init: str = "keras",
         population_size: int = 1,
         num_cells: Sequence[int] | None = None,
         obs_dim: int | None = None,

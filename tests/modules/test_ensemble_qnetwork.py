@@ -73,20 +73,77 @@ def test_members_differ_and_init_like_linear():
     torch.testing.assert_close(layer(x), ref)
 
 
-def test_xavier_normal_init_is_the_default_glorot_weights_zero_biases():
+def test_xavier_normal_init_is_untruncated_glorot_with_dense_fans():
     torch.manual_seed(2)
     layer = EnsembleLinear(20, 80, 64, init="xavier_normal")
     assert torch.equal(layer.bias, torch.zeros_like(layer.bias))
     std = (2 / (80 + 64)) ** 0.5
     assert abs(layer.weight.std().item() - std) < 0.02 * std  # 102 400 normal draws
-    assert layer.weight.abs().max() > 3 * std  # normal, not uniform over ±1/√in
-    # the network's and the config's default is the authors' init (issue 10; outputs/init_comparison/),
-    # for f and the prior alike
-    net = EnsembleQNetwork(num_members=3, prior_scale=3.0)
-    assert net.init == "xavier_normal" and NetworkConfig().init == "xavier_normal"
-    biases = [m.bias for m in net.modules() if isinstance(m, EnsembleLinear)]
-    assert len(biases) == 10 and all(torch.equal(b, torch.zeros_like(b)) for b in biases)
+    assert layer.weight.abs().max() > 3 * std  # normal, untruncated, not uniform over ±1/√in
+    # the first slot layer counts as a dense 6->32 here (not the authors' Conv1D fans)
+    net = EnsembleQNetwork(num_members=50, init="xavier_normal")
+    first = net.f.slot_layers[0].weight
+    assert abs(first.std().item() - (2 / 38) ** 0.5) < 0.03 * (2 / 38) ** 0.5
     assert not torch.equal(EnsembleQNetwork(num_members=3, init="torch").f.head.bias, torch.zeros(3, 1, 7))
+
+
+# Keras 2.3.1 as the authors' src/network_architecture.py builds the network: per layer (fan_in, fan_out)
+# by Keras' _compute_fans, and the initializer the file sets (glorot_normal) or Keras' default
+# (glorot_uniform, the output Dense layers). Conv1D(32, kernel 6, stride 6) over one channel: fan_in
+# 1*6, fan_out 32*6; Conv1D(16, kernel 1) over 32 channels: 32, 16; Dense layers: in, out.
+KERAS_LAYERS = {
+    "slot_layers.0": ("normal", 6, 192),
+    "slot_layers.1": ("normal", 32, 16),
+    "ego_layer": ("normal", 3, 16),
+    "joint_layer": ("normal", 16 + 4 * 16, 64),
+    "head": ("uniform", 64, 7),
+}
+
+
+@pytest.mark.parametrize("part", ["f", "prior"])
+def test_keras_init_matches_keras_2_3_1_per_layer(part):
+    torch.manual_seed(3)
+    net = EnsembleQNetwork(num_members=400)  # the default init: ~10^4-10^6 draws per layer
+    assert net.init == "keras" and NetworkConfig().init == "keras"
+    trunk = getattr(net, part)
+    layers = dict(zip(trunk._layer_names(), trunk.layers()))
+    assert set(layers) == set(KERAS_LAYERS)
+    for name, (kind, fan_in, fan_out) in KERAS_LAYERS.items():
+        w, b = layers[name].weight, layers[name].bias
+        assert torch.equal(b, torch.zeros_like(b)), name  # zero biases
+        if kind == "normal":
+            # VarianceScaling(1, fan_avg, normal) in Keras 2.3.1: truncated_normal(0, stddev) with
+            # stddev = sqrt(1 / fan_avg) / .87962566103423978, cut at ±2 stddev -> empirical std sqrt(2/(in+out))
+            target = (2 / (fan_in + fan_out)) ** 0.5
+            bound = 2 * target / 0.87962566103423978
+        else:  # glorot_uniform: U(±sqrt(6/(in+out))), std limit/sqrt(3)
+            bound = (6 / (fan_in + fan_out)) ** 0.5
+            target = bound / 3**0.5
+        assert abs(w.std().item() - target) < 0.02 * target, (name, w.std().item(), target)
+        assert abs(w.mean().item()) < 0.02 * target, name
+        assert w.abs().max().item() <= bound, name  # nothing beyond the truncation / the uniform limit
+        assert w.abs().max().item() > 0.97 * bound, name  # ... and the draw reaches it
+        if kind == "normal":  # a truncated normal, not a uniform of the same std: more mass near 0
+            assert (w.abs() < 0.5 * target).float().mean().item() > 0.35, name
+    # the first slot layer is the Conv1D's: 2.3x narrower than a dense 6->32's Glorot
+    assert layers["slot_layers.0"].weight.std().item() < 0.5 * (2 / 38) ** 0.5
+
+
+def test_keras_init_on_the_mlp_family_glorot_normal_hidden_uniform_head():
+    torch.manual_seed(4)
+    net = EnsembleQNetwork(num_members=300, obs_dim=4, n_actions=2, num_cells=[64, 64], dueling=False)
+    assert [l.init for l in net.f.layers()] == ["glorot_normal", "glorot_normal", "glorot_uniform"]
+    head = net.prior.head.weight
+    assert head.abs().max().item() <= (6 / 66) ** 0.5 and head.abs().max().item() > 0.97 * (6 / 66) ** 0.5
+
+
+def test_layer_init_and_receptive_field_are_checked():
+    with pytest.raises(ValueError, match="init must be one of"):
+        EnsembleLinear(2, 6, 4, init="keras")  # a network-level name, not a layer's
+    with pytest.raises(ValueError, match="receptive_field"):
+        EnsembleLinear(2, 6, 4, init="glorot_normal", receptive_field=4)
+    with pytest.raises(ValueError, match="init must be one of"):
+        EnsembleQNetwork(num_members=2, init="glorot")
 
 
 def test_prior_frozen_buffers_not_parameters_and_unchanged_by_training(net):
