@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.data.utils import ACTION_SPACE_MAP
 from torchrl.envs import EnvBase
 
 from rpf_torchrl.envs import dynamics
@@ -40,6 +41,14 @@ class ActionSpec(Categorical):
     :meth:`IntersectionEnv.rand_action` samples from it). A transform such as TorchRL's
     ``ActionMask`` may still write a mask into a *copy* of this spec; comparing specs ignores that
     mask, so that ``TransformedEnv.rand_action`` keeps delegating to the env's mask-aware one.
+
+    TorchRL looks an action space up by the spec's exact type (``torchrl.data.utils.ACTION_SPACE_MAP``,
+    read by ``QValueActor``, ``QValueModule`` and ``DQNLoss``); this class is registered there as
+    ``"categorical"``, so TorchRL's own DQN pieces take the env's spec as they take a ``Categorical``.
+
+    >>> from torchrl.data.utils import ACTION_SPACE_MAP
+    >>> ACTION_SPACE_MAP[ActionSpec]
+    'categorical'
     """
 
     def __eq__(self, other):
@@ -53,6 +62,10 @@ class ActionSpec(Categorical):
         )
 
     __hash__ = Categorical.__hash__
+
+
+# TorchRL maps a spec to its action space by exact type: register the subclass as what it is
+ACTION_SPACE_MAP.setdefault(ActionSpec, "categorical")
 
 
 def _check_batch_size(batch_size) -> torch.Size:
@@ -455,10 +468,12 @@ class IntersectionEnv(EnvBase):
         mask = None if tensordict is None else tensordict.get("action_mask", None)
         if mask is None:
             mask = self.legal_BA
-        m = mask.reshape(-1, N_ACTIONS + 1)
-        if m.shape[0] != self._nb:
-            raise ValueError(f"action_mask has shape {list(mask.shape)}, expected {[*self.batch_size, N_ACTIONS + 1]}")
-        a = torch.multinomial(m.to(torch.float32), 1).reshape(self.batch_size)
+        if mask.shape[-1:] != (N_ACTIONS + 1,) or mask.numel() != self._nb * (N_ACTIONS + 1):
+            raise ValueError(
+                f"rand_action: 'action_mask' has shape {list(mask.shape)}, expected {[*self.batch_size, N_ACTIONS + 1]}"
+            )
+        m = mask.reshape(-1, N_ACTIONS + 1).to(torch.float32)
+        a = torch.multinomial(m, 1).reshape(self.batch_size)
         if tensordict is None:
             return TensorDict({"action": a}, batch_size=self.batch_size, device=self.device)
         tensordict.set("action", a)
@@ -474,17 +489,6 @@ class IntersectionEnv(EnvBase):
             if missing:
                 tensordict.update(tensordict_reset.select(*missing))
         return super()._reset_proc_data(tensordict, tensordict_reset)
-
-    def rand_action(self, tensordict: Optional[TensorDictBase] = None):
-        mask = None if tensordict is None else tensordict.get("action_mask", None)
-        if mask is None:
-            mask = self.legal_BA
-        m = mask.reshape(-1, N_ACTIONS + 1).to(torch.float32)
-        a = torch.multinomial(m, 1).reshape(self.batch_size)
-        if tensordict is None:
-            return TensorDict({"action": a}, batch_size=self.batch_size, device=self.device)
-        tensordict.set("action", a)
-        return tensordict
 
     # ------------------------------------------------------------------ public helpers
     @property

@@ -25,7 +25,13 @@ class SampleEnsembleMember(Transform):
         * reads ``"_reset"`` (done-shaped, ``[*B, 1]``) on partial resets: only rows being reset get a new
           ν, the others keep theirs (read back from the input tensordict, which is why the key is also
           declared in the state spec, as ``StepCounter`` does with ``step_count``);
-        * reads ``ensemble_index_key`` from the input tensordict at each step (it must come from reset).
+        * reads ``ensemble_index_key`` from the input tensordict at each step (it must come from reset);
+        * checks, before the env below it steps, what the policy wrote: ``action_value_key`` (default
+          ``"action_value"``, ``[*B, K, A]`` of an ensemble actor) must have ``K = num_members`` members
+          (``SampleEnsembleMember(num_members=3)`` in front of a K = 5 network would use members 0–2
+          only), and every action of the env's action spec must have the spec's shape (an integer index
+          written into a one-hot env would be read as action 0). Either misuse raises ``ValueError``
+          naming the argument to set; nothing is written.
 
     Specs: ``Categorical(K, shape=batch_size, dtype=int64)`` is added to the observation spec and to the
     full state spec.
@@ -41,9 +47,11 @@ class SampleEnsembleMember(Transform):
     reset of no row draws nothing.
 
     Args (keyword-only):
-        num_members: K (>= 1).
+        num_members: K (>= 1), the ensemble network's ``num_members``.
         seed: seed of the private generator (int), or one seed per row group (list of int).
         ensemble_index_key: output key.
+        action_value_key: where an ensemble actor writes its ``[*B, K, A]`` values, checked against
+            ``num_members`` at each step (``None``: not checked).
 
     >>> t = SampleEnsembleMember(num_members=10, seed=0)
     >>> t.num_members, t.ensemble_index_key
@@ -55,20 +63,28 @@ class SampleEnsembleMember(Transform):
     True
     """
 
-    def __init__(self, *, num_members: int, seed: int | list[int] | None = None, ensemble_index_key="ensemble_index"):
+    def __init__(self, *, num_members: int, seed: int | list[int] | None = None, ensemble_index_key="ensemble_index",
+                 action_value_key="action_value"):
         if isinstance(num_members, bool) or not isinstance(num_members, int) or num_members < 1:
-            raise ValueError(f"num_members must be a positive int, got {num_members!r}")
+            raise ValueError(f"SampleEnsembleMember: num_members must be a positive int (the network's K), "
+                             f"got {num_members!r}")
         super().__init__(in_keys=[], out_keys=[ensemble_index_key])
         self.num_members = num_members
         self.ensemble_index_key = ensemble_index_key
+        self.action_value_key = action_value_key
+        self._action_shapes: dict = {}
         self.set_seed(seed)
 
     # ---------------------------------------------------------------- randomness
     def set_seed(self, seed: int | list[int] | None) -> None:
         """(Re)seed the private generator(s); ``None`` picks a non-deterministic seed."""
+        if isinstance(seed, bool) or not (seed is None or isinstance(seed, int) or isinstance(seed, (list, tuple))):
+            raise TypeError(f"SampleEnsembleMember: seed must be None, an int or a list of ints, got {seed!r}")
         seeds = [seed] if seed is None or isinstance(seed, int) else list(seed)
         if not seeds:
-            raise ValueError("seed: an empty list of group seeds")
+            raise ValueError("SampleEnsembleMember: seed is an empty list of group seeds; pass an int or one int per group")
+        if any(isinstance(s, bool) or not isinstance(s, int) for s in seeds if s is not None):
+            raise TypeError(f"SampleEnsembleMember: seed must be None, an int or a list of ints, got {seed!r}")
         self._generators = [torch.Generator(device="cpu") for _ in seeds]
         for g, s in zip(self._generators, seeds):
             g.seed() if s is None else g.manual_seed(int(s))
@@ -130,6 +146,26 @@ class SampleEnsembleMember(Transform):
         next_tensordict.set(self.ensemble_index_key, idx.clone())
         return next_tensordict
 
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # the policy's output, before the env below this transform steps with it
+        key = self.action_value_key
+        value = None if key is None else tensordict.get(key, None)
+        if value is not None and value.dim() == tensordict.batch_dims + 2 and value.shape[-2] != self.num_members:
+            raise ValueError(
+                f"SampleEnsembleMember(num_members={self.num_members}) draws members 0..{self.num_members - 1}, but "
+                f"the actor's {key!r} has {value.shape[-2]} members (shape {list(value.shape)}): set "
+                f"num_members={value.shape[-2]}, the network's num_members"
+            )
+        for action_key, (shape, what) in self._action_shapes.items():
+            action = tensordict.get(action_key, None)
+            if action is not None and action.shape != shape:
+                raise ValueError(
+                    f"the policy wrote {action_key!r} of shape {list(action.shape)} ({action.dtype}) but the env's "
+                    f"action spec is {what} of shape {list(shape)}: build the actor with action_spec=env.action_spec "
+                    f"(e.g. make_thompson_actor(net, action_spec=env.action_spec)) so it writes the env's encoding"
+                )
+        return tensordict
+
     def _spec(self, shape, device) -> Categorical:
         return Categorical(self.num_members, shape=shape, dtype=torch.int64, device=device)
 
@@ -139,6 +175,12 @@ class SampleEnsembleMember(Transform):
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
+        actions = input_spec.get("full_action_spec", None)
+        if actions is not None:  # what the env below expects (checked in _inv_call); a snapshot, specs are mutable
+            self._action_shapes = {
+                k: (spec.shape, type(spec).__name__ + (f"(n={spec.space.n})" if hasattr(spec.space, "n") else ""))
+                for k, spec in actions.items(True, True)
+            }
         if input_spec["full_state_spec"] is None:
             input_spec["full_state_spec"] = Composite(shape=input_spec.shape, device=input_spec.device)
         input_spec["full_state_spec", self.ensemble_index_key] = self._spec(

@@ -8,6 +8,13 @@
   :class:`~torchrl.modules.EGreedyModule` with mask-aware random actions.
 
 Every module masks unavailable actions (``action_mask`` False) with ``-inf``: they are never chosen.
+
+Action encoding: with ``action_spec=None`` an actor writes integer indices ``[*B]`` int64, the
+intersection's encoding; the ``make_*_actor`` factories then refuse a network that is not the
+intersection's (``obs_dim=27, n_actions=6``), since a one-hot env (TorchRL ``GymEnv``'s default) would
+read every index as action 0. For any other env pass ``action_spec=env.action_spec`` (``Categorical``,
+``OneHot`` or a ``Composite`` holding the action): actions are then written in the spec's encoding, and
+the network's action count and the fallback are checked against the spec when the actor is built.
 """
 
 from __future__ import annotations
@@ -35,7 +42,7 @@ __all__ = [
     "LearnedActionEGreedyModule",
 ]
 
-from rpf_torchrl.layout import FALLBACK_ACTION  # noqa: E402  (the intersection's a_safe; the layout, one place)
+from rpf_torchrl.layout import FALLBACK_ACTION, N_ACTIONS, OBS_DIM  # noqa: E402  (the intersection's layout, one place)
 
 
 class _KeyedModule(TensorDictModuleBase):
@@ -65,19 +72,37 @@ class _KeyedModule(TensorDictModuleBase):
         self._update_in_out_keys()
         return self
 
-    def _init_spec(self, action_spec) -> None:
+    def _init_spec(self, action_spec, action_key="action") -> None:
         """The env's action spec (optional): ``Categorical(n)`` (integer actions) or ``OneHot(n)`` (one-hot
-        actions, as TorchRL's default ``GymEnv``); the module then checks its actions against ``n`` and
-        writes them in the spec's encoding."""
-        if action_spec is not None and not isinstance(action_spec, (Categorical, OneHot)):
-            raise TypeError(f"action_spec must be a torchrl Categorical or OneHot spec, got {type(action_spec).__name__}")
-        self.spec = action_spec
+        actions, as TorchRL's default ``GymEnv``), or a ``Composite`` holding one at ``action_key`` (e.g.
+        ``env.full_action_spec``); the module then checks its actions against ``n`` and writes them in the
+        spec's encoding."""
+        self.spec = _leaf_action_spec(type(self).__name__, action_spec, action_key)
+
+    def _get_action_value(self, tensordict: TensorDictBase) -> Tensor:
+        q = tensordict.get(self.action_value_key, None)
+        name = type(self).__name__
+        if q is None:
+            raise KeyError(
+                f"{name}: no {self.action_value_key!r} in the input (keys: {sorted(map(str, tensordict.keys()))}); "
+                "it is written by the ensemble value module in front of it (use the make_*_actor factories), "
+                "or remap the key with set_keys(action_value_key=...)"
+            )
+        if q.dim() < max(2, tensordict.batch_dims + 2) or not q.dtype.is_floating_point:
+            raise ValueError(
+                f"{name}: {self.action_value_key!r} must be a float tensor [*B, K, A] (K ensemble members, A actions), "
+                f"got {q.dtype} of shape {list(q.shape)}; an EnsembleQNetwork in acting mode writes it"
+            )
+        return q
 
     def _write_action(self, tensordict: TensorDictBase, action_B: Tensor, n_learned: int) -> None:
         if self.spec is not None:
             n = int(self.spec.space.n)
             if n_learned > n:
-                raise ValueError(f"the network has {n_learned} actions but the action spec only {n}")
+                raise ValueError(
+                    f"{type(self).__name__}: the network has {n_learned} actions but the action spec only {n}: "
+                    f"build the EnsembleQNetwork with n_actions={n} (or pass the env's own action_spec)"
+                )
             if isinstance(self.spec, OneHot):
                 action_B = torch.nn.functional.one_hot(action_B, n).to(self.spec.dtype)
         tensordict.set(self.action_key, action_B)
@@ -92,15 +117,25 @@ class _KeyedModule(TensorDictModuleBase):
                 f"{sorted(map(str, tensordict.keys()))}); build the actor with action_mask_key=None for an env "
                 "without action masks (every action is then available), or remap the key with set_keys"
             )
-        if mask_BA.shape[-1] > q_BA.shape[-1]:
+        A = q_BA.shape[-1]
+        if mask_BA.shape[-1] > A:
             # an env's mask may carry more columns than the learned actions (the intersection's
             # 7th, the fallback): the first A columns are the learned actions' mask
-            mask_BA = mask_BA[..., : q_BA.shape[-1]]
+            mask_BA = mask_BA[..., :A]
         if mask_BA.shape != q_BA.shape:
             raise ValueError(
-                f"{self.action_mask_key!r} has shape {tuple(mask_BA.shape)}, expected {tuple(q_BA.shape)}"
+                f"{type(self).__name__}: {self.action_mask_key!r} has shape {list(mask_BA.shape)}, expected "
+                f"{list(q_BA.shape)} ([*B, A] with A={A} the network's actions, or wider with extra columns after "
+                "them); build the network with the env's action count, or pass action_mask_key=None"
             )
-        return mask_BA.to(torch.bool)
+        if mask_BA.dtype != torch.bool:
+            if mask_BA.dtype.is_complex or not bool(((mask_BA == 0) | (mask_BA == 1)).all()):
+                raise ValueError(
+                    f"{type(self).__name__}: {self.action_mask_key!r} must be a bool mask (True = available), got "
+                    f"{mask_BA.dtype} values other than 0/1; pass the env's boolean action mask"
+                )
+            mask_BA = mask_BA.to(torch.bool)
+        return mask_BA
 
 
 class EnsembleActor(TensorDictSequential):
@@ -133,6 +168,51 @@ class EnsembleActor(TensorDictSequential):
 def _masked_argmax(values_BA: Tensor, allowed_BA: Tensor) -> Tensor:
     """argmax over the last dim among ``allowed`` entries (first index on ties)."""
     return values_BA.masked_fill(~allowed_BA, -math.inf).argmax(dim=-1)
+
+
+def _leaf_action_spec(who: str, action_spec, action_key="action"):
+    """``action_spec`` as a ``Categorical`` / ``OneHot`` leaf (a ``Composite``'s entry at ``action_key``), or None."""
+    if isinstance(action_spec, Composite):
+        try:
+            action_spec = action_spec[action_key]
+        except KeyError:
+            raise KeyError(
+                f"{who}: the Composite action_spec has no {action_key!r} entry (keys: "
+                f"{sorted(map(str, action_spec.keys(True, True)))}); pass the action's own spec, e.g. env.action_spec"
+            ) from None
+    if action_spec is not None and not isinstance(action_spec, (Categorical, OneHot)):
+        raise TypeError(
+            f"{who}: action_spec must be a torchrl Categorical or OneHot spec (e.g. env.action_spec), "
+            f"got {type(action_spec).__name__}"
+        )
+    return action_spec
+
+
+def _check_actor_args(who: str, net, action_spec, action_key, fallback_action=None):
+    """Build-time checks of a ``make_*_actor`` factory: the network, the action encoding, its action count and
+    the fallback, each against the env's ``action_spec`` (or, without one, the intersection's layout)."""
+    if not isinstance(net, EnsembleQNetwork):
+        raise TypeError(f"{who}: net must be an rpf_torchrl.modules.EnsembleQNetwork, got {type(net).__name__}")
+    spec = _leaf_action_spec(who, action_spec, action_key)
+    if spec is None:
+        if (net.obs_dim, net.n_actions) != (OBS_DIM, N_ACTIONS):
+            raise ValueError(
+                f"{who}: pass action_spec=env.action_spec for this network (obs_dim={net.obs_dim}, "
+                f"n_actions={net.n_actions}): without it the actor writes integer indices, the intersection's "
+                "encoding, and a one-hot env (TorchRL GymEnv's default) would read every one as action 0"
+            )
+        if fallback_action is not None and fallback_action > N_ACTIONS:
+            raise ValueError(
+                f"{who}: fallback_action={fallback_action} is not an action of the intersection (0..{N_ACTIONS}); "
+                "pass the env's own fallback_action and action_spec=env.action_spec"
+            )
+        return
+    n = int(spec.space.n)
+    if net.n_actions > n:
+        raise ValueError(
+            f"{who}: the network has n_actions={net.n_actions} but action_spec has {n} actions: build the "
+            f"EnsembleQNetwork with n_actions={n} (or fewer, the env's learned actions)"
+        )
 
 
 class ThompsonQValueModule(_KeyedModule):
@@ -170,7 +250,7 @@ class ThompsonQValueModule(_KeyedModule):
         action_spec=None,
     ) -> None:
         super().__init__()
-        self._init_spec(action_spec)
+        self._init_spec(action_spec, action_key)
         self._init_keys(
             action_value_key=action_value_key,
             ensemble_index_key=ensemble_index_key,
@@ -179,16 +259,34 @@ class ThompsonQValueModule(_KeyedModule):
         )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        q_BKA = tensordict.get(self.action_value_key)
-        idx_B = tensordict.get(self.ensemble_index_key).to(torch.int64)
+        q_BKA = self._get_action_value(tensordict)
+        idx_B = tensordict.get(self.ensemble_index_key, None)
+        if idx_B is None:
+            raise KeyError(
+                f"ThompsonQValueModule: no {self.ensemble_index_key!r} in the input (keys: "
+                f"{sorted(map(str, tensordict.keys()))}); it is written by the env transform "
+                f"rpf_torchrl.envs.SampleEnsembleMember: use TransformedEnv(env, SampleEnsembleMember(num_members="
+                f"{q_BKA.shape[-2]})), or remap the key with set_keys(ensemble_index_key=...)"
+            )
+        if idx_B.dtype.is_floating_point or idx_B.dtype.is_complex or idx_B.dtype == torch.bool:
+            raise ValueError(
+                f"ThompsonQValueModule: {self.ensemble_index_key!r} must be an integer tensor (member indices), "
+                f"got {idx_B.dtype}"
+            )
+        idx_B = idx_B.to(torch.int64)
         K, A = q_BKA.shape[-2:]
         if idx_B.shape != q_BKA.shape[:-2]:
             raise ValueError(
-                f"{self.ensemble_index_key!r} has shape {tuple(idx_B.shape)}, "
-                f"expected {tuple(q_BKA.shape[:-2])}"
+                f"ThompsonQValueModule: {self.ensemble_index_key!r} has shape {list(idx_B.shape)}, expected "
+                f"{list(q_BKA.shape[:-2])} (one member index per row of {self.action_value_key!r} "
+                f"{list(q_BKA.shape)})"
             )
         if idx_B.numel() and (idx_B.min() < 0 or idx_B.max() >= K):
-            raise ValueError(f"{self.ensemble_index_key!r} must be in [0, {K - 1}], got {idx_B}")
+            raise ValueError(
+                f"ThompsonQValueModule: {self.ensemble_index_key!r} must be in [0, {K - 1}] (the network has K={K} "
+                f"members), got values in [{int(idx_B.min())}, {int(idx_B.max())}]: set SampleEnsembleMember's "
+                f"num_members={K}"
+            )
         gather_B1A = idx_B[..., None, None].expand(*idx_B.shape, 1, A)
         q_BA = q_BKA.gather(-2, gather_B1A).squeeze(-2)
         action_B = _masked_argmax(q_BA, self._mask_BA(tensordict, q_BA))
@@ -268,10 +366,11 @@ class ConfidenceGatedQValueModule(_KeyedModule):
             raise ValueError(f"eps must be a finite float > 0, got {eps!r}")
         if isinstance(fallback_action, bool) or not isinstance(fallback_action, int) or fallback_action < 0:
             raise ValueError(f"fallback_action must be an int >= 0, got {fallback_action!r}")
-        self._init_spec(action_spec)
-        if action_spec is not None and fallback_action >= int(action_spec.space.n):
+        self._init_spec(action_spec, action_key)
+        if self.spec is not None and fallback_action >= int(self.spec.space.n):
+            n = int(self.spec.space.n)
             raise ValueError(f"fallback_action={fallback_action} is not an action of the action spec "
-                             f"(0..{int(action_spec.space.n) - 1}): pass the env's fallback action explicitly")
+                             f"(0..{n - 1}): pass the env's fallback action explicitly, fallback_action=<0..{n - 1}>")
         self.cv_safe = cv_safe
         self.fallback_action = fallback_action
         self.eps = eps
@@ -292,7 +391,7 @@ class ConfidenceGatedQValueModule(_KeyedModule):
         return mean_BA, cv_BA.clamp(max=torch.finfo(cv_BA.dtype).max)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        q_BKA = tensordict.get(self.action_value_key)
+        q_BKA = self._get_action_value(tensordict)
         mean_BA, cv_BA = self.coefficient_of_variation(q_BKA)
         available_BA = self._mask_BA(tensordict, mean_BA)
         confident_BA = available_BA & (cv_BA < self.cv_safe)
@@ -381,9 +480,13 @@ def make_thompson_actor(
 ) -> EnsembleActor:
     """Training actor of the ensemble RPF agent: ``EnsembleActor(value module, Thompson)``.
 
-    Reads ``observation [*B, 27]``, ``ensemble_index [*B]``, ``action_mask [*B, 6]``; writes
-    ``action_value [*B, K, 6]`` and ``action [*B]``. The env must carry ``ensemble_index``
-    (:class:`~rpf_torchrl.modules.SampleEnsembleMember`).
+    Reads ``observation [*B, O]``, ``ensemble_index [*B]``, ``action_mask [*B, A]`` (or wider: the
+    intersection's is ``[*B, 7]``, its first ``A = 6`` columns are read; ``action_mask_key=None`` for an env
+    without a mask); writes ``action_value [*B, K, A]`` and ``action`` (``[*B]`` int64, or one-hot
+    ``[*B, n]`` with a ``OneHot`` ``action_spec``). The env must carry ``ensemble_index``: append
+    :class:`~rpf_torchrl.envs.SampleEnsembleMember` ``(num_members=K)`` to it. For an env other than the
+    intersection pass ``action_spec=env.action_spec`` (see the module docstring); the network's action
+    count is checked against it here.
 
     >>> from tensordict import TensorDict
     >>> actor = make_thompson_actor(EnsembleQNetwork(num_members=3))
@@ -392,6 +495,7 @@ def make_thompson_actor(
     >>> actor(td)["action"].shape
     torch.Size([4])
     """
+    _check_actor_args("make_thompson_actor", net, action_spec, action_key)
     return EnsembleActor(
         make_ensemble_value_module(
             net, member_aligned=False, observation_key=observation_key, action_value_key=action_value_key
@@ -423,6 +527,9 @@ def make_gated_actor(
     Reads ``observation``, ``action_mask``; writes ``action_value``, ``action``, ``cv``,
     ``fallback_used``, ``action_cv`` (shapes as in :class:`ConfidenceGatedQValueModule`).
     ``cv_safe=float("inf")`` gives the ungated mean-greedy policy (also the DQN's greedy test policy).
+    For an env other than the intersection pass ``action_spec=env.action_spec`` and that env's own
+    ``fallback_action`` (default 6, the intersection's a_safe): both and the network's action count are
+    checked against the spec here, when the actor is built, not when the gate first fires.
 
     >>> from tensordict import TensorDict
     >>> actor = make_gated_actor(EnsembleQNetwork(num_members=3), cv_safe=float("inf"))
@@ -431,6 +538,7 @@ def make_gated_actor(
     >>> td["action"].shape, td["cv"].shape, td["fallback_used"].any().item()
     (torch.Size([2]), torch.Size([2, 6]), False)
     """
+    _check_actor_args("make_gated_actor", net, action_spec, action_key, fallback_action)
     return EnsembleActor(
         make_ensemble_value_module(
             net, member_aligned=False, observation_key=observation_key, action_value_key=action_value_key
@@ -512,6 +620,13 @@ def make_dqn_actor(
     >>> actor(TensorDict(observation=torch.zeros(5, 27), action_mask=mask, batch_size=[5]))["action"]
     tensor([3, 3, 3, 3, 3])
     """
+    _check_actor_args("make_dqn_actor", net, action_spec, action_key, fallback_action)
+    for name, value in (("eps_init", eps_init), ("eps_end", eps_end)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
+            raise ValueError(f"make_dqn_actor: {name} must be a float in [0, 1], got {value!r}")
+    if isinstance(annealing_num_steps, bool) or not isinstance(annealing_num_steps, int) or annealing_num_steps < 1:
+        raise ValueError(f"make_dqn_actor: annealing_num_steps must be an int >= 1, got {annealing_num_steps!r}")
+    action_spec = _leaf_action_spec("make_dqn_actor", action_spec, action_key)
     gate = ConfidenceGatedQValueModule(
         cv_safe=math.inf,
         action_value_key=action_value_key,

@@ -367,3 +367,24 @@ def test_int_seed_keeps_todays_numbers():
 def test_bad_population_seeds_raise(kwargs, err):
     with pytest.raises(err, match="seed"):
         IntersectionEnv(**kwargs)
+
+
+def test_rand_action_is_defined_once_and_refuses_a_mask_of_the_wrong_shape():
+    """Issue 32: ``IntersectionEnv.rand_action`` had two definitions (the second silently replaced the first)."""
+    import ast
+    import inspect
+
+    from rpf_torchrl.envs import intersection
+
+    tree = ast.parse(inspect.getsource(intersection))
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "IntersectionEnv")
+    names = [n.name for n in cls.body if isinstance(n, ast.FunctionDef)]
+    assert len(names) == len(set(names)), sorted(n for n in names if names.count(n) > 1)
+    env = IntersectionEnv(batch_size=[3], seed=0)
+    td = env.reset()
+    torch.manual_seed(0)
+    a = env.rand_action(td.clone())["action"]
+    torch.manual_seed(0)  # the same draws as one multinomial over the td's mask
+    assert torch.equal(a, torch.multinomial(td["action_mask"].float(), 1).reshape(3))
+    with pytest.raises(ValueError, match=r"rand_action: 'action_mask' has shape \[3, 6\], expected \[3, 7\]"):
+        env.rand_action(td.set("action_mask", td["action_mask"][:, :6]))

@@ -394,15 +394,18 @@ def test_action_specs_one_hot_and_an_explicit_fallback():
     td = TensorDict(observation=torch.randn(5, 4), ensemble_index=torch.zeros(5, dtype=torch.long), batch_size=[5])
     out = make_thompson_actor(net, action_mask_key=None, action_spec=OneHot(2))(td.clone())
     assert out["action"].shape == (5, 2) and bool((out["action"].sum(-1) == 1).all())
-    plain = make_thompson_actor(net, action_mask_key=None)(td.clone())["action"]
+    plain = make_thompson_actor(net, action_mask_key=None, action_spec=Categorical(2))(td.clone())["action"]
     assert torch.equal(out["action"].long().argmax(-1), plain)
     with pytest.raises(ValueError, match="fallback_action=6 is not an action of the action spec"):
         make_gated_actor(net, action_mask_key=None, action_spec=Categorical(2))
     gated = make_gated_actor(net, cv_safe=1e-9, fallback_action=0, action_mask_key=None, action_spec=OneHot(2))
     out = gated(td.clone())
     assert bool(out["fallback_used"].all()) and bool((out["action"][:, 0] == 1).all())
+    with pytest.raises(ValueError, match="network has n_actions=2 but action_spec has 1 actions"):
+        make_thompson_actor(net, action_mask_key=None, action_spec=Categorical(1))  # refused when built
     with pytest.raises(ValueError, match="network has 2 actions but the action spec only 1"):
-        make_thompson_actor(net, action_mask_key=None, action_spec=Categorical(1))(td.clone())
+        ThompsonQValueModule(action_mask_key=None, action_spec=Categorical(1))(make_thompson_actor(
+            net, action_mask_key=None, action_spec=Categorical(2))(td.clone()))  # a module alone: when called
     with pytest.raises(TypeError, match="Categorical or OneHot"):
         make_thompson_actor(net, action_spec="categorical")
 
@@ -447,3 +450,136 @@ def test_actor_set_keys_updates_in_keys_and_refuses_unknown_names():
     assert actor(td)["action"].tolist() == [4, 4, 4]
     with pytest.raises(ValueError, match="unknown key name"):
         actor.set_keys(action_mask="mask")
+
+
+# ------------------------------------------------------------------ issue 34: the pieces on any TorchRL env
+def _cartpole(**kw):
+    from torchrl.envs import GymEnv
+
+    return GymEnv("CartPole-v1", **kw)
+
+
+def _cartpole_net(K=5, n_actions=2):
+    torch.manual_seed(0)
+    return EnsembleQNetwork(num_members=K, obs_dim=4, n_actions=n_actions, num_cells=[16])
+
+
+def test_issue34_2_an_actor_without_action_spec_never_drives_a_one_hot_env_with_indices():
+    """The issue's repro: on GymEnv's one-hot CartPole, an actor without action_spec used to write
+    integer indices, all read as action 0 (always left). It is refused when built, naming the argument."""
+    env = TransformedEnv(_cartpole(), SampleEnsembleMember(num_members=5))
+    with pytest.raises(ValueError, match=r"pass action_spec=env\.action_spec .*one-hot"):
+        env.rollout(30, make_thompson_actor(_cartpole_net(), action_mask_key=None))
+    for factory in (make_gated_actor, make_dqn_actor):
+        with pytest.raises(ValueError, match=r"pass action_spec=env\.action_spec"):
+            factory(_cartpole_net(K=1), action_mask_key=None, fallback_action=0)
+    # with the env's spec: one-hot actions, the member's greedy action
+    actor = make_thompson_actor(_cartpole_net(), action_mask_key=None, action_spec=env.action_spec)
+    td = env.rollout(30, actor)
+    assert td["action"].shape[-1] == 2 and bool((td["action"].sum(-1) == 1).all())
+    greedy = td["action_value"].gather(-2, td["ensemble_index"][..., None, None].expand(-1, 1, 2)).squeeze(-2)
+    assert torch.equal(td["action"].long().argmax(-1), greedy.argmax(-1))
+
+
+def test_issue34_2_sample_ensemble_member_refuses_an_index_for_a_one_hot_env():
+    """A hand-built actor (the modules alone, no spec) on a one-hot env: the transform sees the action
+    before the env does and refuses it, instead of letting the env read it as action 0."""
+    from rpf_torchrl.modules import make_ensemble_value_module
+    from rpf_torchrl.modules.actors import EnsembleActor
+
+    net = _cartpole_net()
+    actor = EnsembleActor(make_ensemble_value_module(net, member_aligned=False), ThompsonQValueModule(action_mask_key=None))
+    env = TransformedEnv(_cartpole(), SampleEnsembleMember(num_members=5))
+    with pytest.raises(ValueError, match=r"'action' of shape \[\] .* OneHot\(n=2\) of shape \[2\]: build the actor "
+                                         r"with action_spec=env\.action_spec"):
+        env.rollout(5, actor)
+    # the integer encoding env takes the same actor
+    env = TransformedEnv(_cartpole(categorical_action_encoding=True), SampleEnsembleMember(num_members=5))
+    r = env.rollout(5, actor)
+    assert r["action"].dtype == torch.int64 and r["action"].shape == r.shape
+
+
+def test_issue34_3_a_missing_ensemble_index_names_its_key_and_transform():
+    from rpf_torchrl.envs import IntersectionEnv
+
+    with pytest.raises(KeyError, match=r"no 'ensemble_index' in the input .*SampleEnsembleMember\(num_members=5\)"):
+        IntersectionEnv(batch_size=[4]).rollout(3, make_thompson_actor(EnsembleQNetwork(num_members=5)))
+    env = TransformedEnv(IntersectionEnv(batch_size=[4], seed=0), SampleEnsembleMember(num_members=5, seed=0))
+    with pytest.raises(KeyError, match=r"no 'nu' in the input .*SampleEnsembleMember.*set_keys\(ensemble_index_key"):
+        env.rollout(3, make_thompson_actor(EnsembleQNetwork(num_members=5), ensemble_index_key="nu"))
+    with pytest.raises(ValueError, match="'ensemble_index' must be an integer tensor"):
+        ThompsonQValueModule(action_mask_key=None)(_td((2,), action_value=torch.zeros(2, 3, 6),
+                                                       ensemble_index=torch.tensor([0.0, 1.7])))
+
+
+def test_issue34_3_a_member_count_mismatch_with_the_transform_is_refused():
+    from rpf_torchrl.envs import IntersectionEnv
+
+    # fewer members drawn than the network has: members 3, 4 would never act
+    env = TransformedEnv(IntersectionEnv(batch_size=[4], seed=0), SampleEnsembleMember(num_members=3, seed=0))
+    with pytest.raises(ValueError, match=r"SampleEnsembleMember\(num_members=3\) .* has 5 members .*set num_members=5"):
+        env.rollout(3, make_thompson_actor(EnsembleQNetwork(num_members=5)))
+    # more: an index the network does not have
+    env = TransformedEnv(IntersectionEnv(batch_size=[64], seed=0), SampleEnsembleMember(num_members=9, seed=0))
+    with pytest.raises(ValueError, match=r"must be in \[0, 4\] \(the network has K=5 members\)"):
+        env.rollout(3, make_thompson_actor(EnsembleQNetwork(num_members=5)))
+    # matching: fine
+    env = TransformedEnv(IntersectionEnv(batch_size=[4], seed=0), SampleEnsembleMember(num_members=5, seed=0))
+    assert env.rollout(3, make_thompson_actor(EnsembleQNetwork(num_members=5)), break_when_any_done=False).shape == (4, 3)
+
+
+def test_issue34_4_fallback_and_action_count_are_checked_against_the_env_when_built():
+    env = _cartpole()
+    # the issue's repro: the default fallback 6 on CartPole, no spec: refused when built (it crashed when the gate fired)
+    with pytest.raises(ValueError, match=r"pass action_spec=env\.action_spec"):
+        make_gated_actor(_cartpole_net(), cv_safe=1e-9, action_mask_key=None)
+    for factory in (make_gated_actor, make_dqn_actor):
+        with pytest.raises(ValueError, match=r"fallback_action=6 is not an action of the action spec \(0\.\.1\): "
+                                             r"pass .*fallback_action=<0\.\.1>"):
+            factory(_cartpole_net(K=1), action_mask_key=None, action_spec=env.action_spec)
+        with pytest.raises(ValueError, match=r"n_actions=3 but action_spec has 2 actions: build the EnsembleQNetwork "
+                                             r"with n_actions=2"):
+            factory(_cartpole_net(K=1, n_actions=3), action_mask_key=None, action_spec=env.action_spec, fallback_action=0)
+    with pytest.raises(ValueError, match=r"n_actions=3 but action_spec has 2 actions"):
+        make_thompson_actor(_cartpole_net(n_actions=3), action_mask_key=None, action_spec=env.action_spec)
+    # the intersection's layout without a spec: a fallback it does not have
+    with pytest.raises(ValueError, match=r"fallback_action=7 is not an action of the intersection \(0\.\.6\)"):
+        make_gated_actor(EnsembleQNetwork(num_members=2), fallback_action=7)
+    # set right, the gate fires and takes the env's own fallback
+    gated = make_gated_actor(_cartpole_net(), cv_safe=1e-9, fallback_action=0, action_mask_key=None,
+                             action_spec=env.action_spec)
+    td = env.rollout(5, gated)
+    assert bool(td["fallback_used"].all()) and bool((td["action"].long().argmax(-1) == 0).all())
+
+
+def test_issue34_7_actor_misuse_gives_one_line_errors():
+    from torchrl.data import Composite, OneHot
+
+    net = EnsembleQNetwork(num_members=2)
+    td = _td((3,), observation=torch.zeros(3, 27), ensemble_index=torch.zeros(3, dtype=torch.long),
+             action_mask=torch.ones(3, 7, dtype=torch.bool))
+    cases = [
+        (lambda: make_thompson_actor(torch.nn.Linear(27, 6)), TypeError, "net must be an rpf_torchrl.modules.EnsembleQNetwork"),
+        (lambda: make_gated_actor(net, action_spec="categorical"), TypeError, "action_spec must be a torchrl Categorical"),
+        (lambda: make_gated_actor(net, action_spec=Composite(act=OneHot(7))), KeyError, "has no 'action' entry"),
+        (lambda: ThompsonQValueModule()(_td((3,), ensemble_index=torch.zeros(3, dtype=torch.long))), KeyError,
+         "no 'action_value' in the input"),
+        (lambda: ConfidenceGatedQValueModule()(_td((3,), action_value=torch.zeros(3, 6))), ValueError,
+         r"must be a float tensor \[\*B, K, A\]"),
+        (lambda: ConfidenceGatedQValueModule()(_td((3,), action_value=torch.zeros(3, 2, 6),
+                                                   action_mask=torch.ones(3, 4, dtype=torch.bool))), ValueError,
+         r"'action_mask' has shape \[3, 4\], expected \[3, 6\]"),
+        (lambda: ConfidenceGatedQValueModule()(_td((3,), action_value=torch.zeros(3, 2, 6),
+                                                   action_mask=torch.full((3, 6), 3))), ValueError, "must be a bool mask"),
+        (lambda: make_dqn_actor(EnsembleQNetwork(num_members=1), eps_init=2.0), ValueError, r"eps_init must be a float in \[0, 1\]"),
+        (lambda: make_dqn_actor(EnsembleQNetwork(num_members=1), annealing_num_steps=0), ValueError,
+         "annealing_num_steps must be an int >= 1"),
+        (lambda: make_thompson_actor(net)(td.exclude("observation")), KeyError, "observation"),
+    ]
+    for call, err, match in cases:
+        with pytest.raises(err, match=match) as info:
+            call()
+        assert "\n" not in str(info.value).strip("'\""), str(info.value)
+    # a 0/1 integer mask is read as the bool it means
+    out = ConfidenceGatedQValueModule()(_td((3,), action_value=torch.zeros(3, 2, 6), action_mask=torch.eye(3, 6, dtype=torch.int8)))
+    assert out["action"].tolist() == [0, 1, 2]
