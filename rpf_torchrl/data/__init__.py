@@ -3,6 +3,7 @@
 from rpf_torchrl.data.bootstrap import (
     BITS_KEY,
     MASK_KEY,
+    BootstrapMemmapStorage,
     BootstrapReplayBuffer,
     BootstrapSampler,
     BootstrapStorage,
@@ -10,4 +11,13 @@ from rpf_torchrl.data.bootstrap import (
 )
 from rpf_torchrl.data.population import PopulationReplayBuffer
 
-__all__ = ["BITS_KEY", "MASK_KEY", "BootstrapReplayBuffer", "BootstrapSampler", "BootstrapStorage", "make_bootstrap_replay_buffer", "PopulationReplayBuffer"]
+__all__ = [
+    "BITS_KEY",
+    "MASK_KEY",
+    "BootstrapMemmapStorage",
+    "BootstrapReplayBuffer",
+    "BootstrapSampler",
+    "BootstrapStorage",
+    "make_bootstrap_replay_buffer",
+    "PopulationReplayBuffer",
+]

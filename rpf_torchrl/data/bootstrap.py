@@ -49,11 +49,18 @@ from typing import Any, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
-__all__ = ["BootstrapSampler", "BootstrapStorage", "BootstrapReplayBuffer", "check_memmap_sizes", "make_bootstrap_replay_buffer"]
+__all__ = [
+    "BootstrapSampler",
+    "BootstrapStorage",
+    "BootstrapMemmapStorage",
+    "BootstrapReplayBuffer",
+    "check_memmap_sizes",
+    "make_bootstrap_replay_buffer",
+]
 
 MASK_KEY = "bootstrap_mask"
 BITS_KEY = "bootstrap_bits"
@@ -370,28 +377,12 @@ class BootstrapSampler(Sampler):
         return f"{type(self).__name__}(num_members={self.num_members}, p_add={self.p_add})"
 
 
-class BootstrapStorage(LazyTensorStorage):
-    """TorchRL's :class:`~torchrl.data.LazyTensorStorage` whose reads gather only the keys asked for and
-    return the bit-packed bootstrap masks as ``bootstrap_mask`` ``[*I, K]`` bool.
-
-    :meth:`get` is what :meth:`~torchrl.data.ReplayBuffer.sample` calls with the sampler's index: for
-    a tensor index ``[*I]`` (the member-aligned ``[K, M]``) every selected leaf ``[N, *S]`` is gathered
-    with the one op of least fixed cost for its shape (``take``, ``embedding`` or ``index_select``),
-    ``[*I, *S]``, instead of indexing the whole nested TensorDict (about 3x more at the paper's sizes,
-    where the few gathered rows make per-op overheads dominate). Other indices (ints, slices) go
-    through :meth:`LazyTensorStorage.get <torchrl.data.LazyTensorStorage.get>`; both return the same
-    keys, values and dtypes. Writes, ``dumps`` / ``loads`` and ``state_dict`` are TorchRL's.
-
-    Keyword Args:
-        max_size (int): capacity.
-        keys (list of NestedKey, optional): stored keys a read returns (``None``: every stored key but
-            the writer's ``index``, which ``ReplayBuffer.sample`` sets itself).
-        mask_codec (BootstrapSampler, optional): decodes the stored masks (its ``storage_key``) to
-            ``bootstrap_mask``; ``None``: stored values are returned as they are.
-        **kwargs: forwarded to :class:`~torchrl.data.LazyTensorStorage`.
-    """
+class _BootstrapReads:
+    """The read path shared by :class:`BootstrapStorage` and :class:`BootstrapMemmapStorage` (a mixin in
+    front of TorchRL's ``LazyTensorStorage`` / ``LazyMemmapStorage``)."""
 
     def __init__(self, max_size: int, *, keys: Sequence[NestedKey] | None = None, mask_codec=None, **kwargs) -> None:
+        _check_int("max_size", max_size, 1)
         super().__init__(max_size, **kwargs)
         self.keys = None if keys is None else [unravel_key(k) for k in keys]
         self.mask_codec = mask_codec
@@ -423,6 +414,75 @@ class BootstrapStorage(LazyTensorStorage):
         return data
 
 
+class BootstrapStorage(_BootstrapReads, LazyTensorStorage):
+    """TorchRL's :class:`~torchrl.data.LazyTensorStorage` whose reads gather only the keys asked for and
+    return the bit-packed bootstrap masks as ``bootstrap_mask`` ``[*I, K]`` bool.
+
+    :meth:`get` is what :meth:`~torchrl.data.ReplayBuffer.sample` calls with the sampler's index: for
+    a tensor index ``[*I]`` (the member-aligned ``[K, M]``) every selected leaf ``[N, *S]`` is gathered
+    with the one op of least fixed cost for its shape (``take``, ``embedding`` or ``index_select``),
+    ``[*I, *S]``, instead of indexing the whole nested TensorDict (about 3x more at the paper's sizes,
+    where the few gathered rows make per-op overheads dominate). Other indices (ints, slices) go
+    through :meth:`LazyTensorStorage.get <torchrl.data.LazyTensorStorage.get>`; both return the same
+    keys, values and dtypes. Writes, ``dumps`` / ``loads`` and ``state_dict`` are TorchRL's.
+
+    Keyword Args:
+        max_size (int): capacity.
+        keys (list of NestedKey, optional): stored keys a read returns (``None``: every stored key but
+            the writer's ``index``, which ``ReplayBuffer.sample`` sets itself).
+        mask_codec (BootstrapSampler, optional): decodes the stored masks (its ``storage_key``) to
+            ``bootstrap_mask``; ``None``: stored values are returned as they are.
+        **kwargs: forwarded to :class:`~torchrl.data.LazyTensorStorage`.
+    """
+
+
+class BootstrapMemmapStorage(_BootstrapReads, LazyMemmapStorage):
+    """TorchRL's disk-backed :class:`~torchrl.data.LazyMemmapStorage` with :class:`BootstrapStorage`'s reads:
+    every leaf is a memory-mapped file (``scratch_dir``; a temporary folder by default), for a replay
+    memory larger than RAM. Reads return ordinary in-memory tensors, bit for bit those of a
+    :class:`BootstrapStorage` holding the same data.
+
+    Keyword Args:
+        max_size (int): capacity.
+        keys, mask_codec: as :class:`BootstrapStorage`.
+        **kwargs: forwarded to :class:`~torchrl.data.LazyMemmapStorage` (``scratch_dir``, ``device``,
+            ``existsok``, ...).
+    """
+
+
+#: the TorchRL storages a BootstrapReplayBuffer adopts (``storage=``), and the class each becomes
+_ADOPTED_STORAGES = {LazyTensorStorage: BootstrapStorage, LazyMemmapStorage: BootstrapMemmapStorage}
+
+
+def _adopt_storage(storage, capacity: int | None, keys, mask_codec) -> _BootstrapReads:
+    """A user's empty ``LazyTensorStorage`` / ``LazyMemmapStorage`` (or Bootstrap one) as the buffer's storage."""
+    if isinstance(storage, _BootstrapReads):
+        cls = type(storage)
+    else:
+        cls = _ADOPTED_STORAGES.get(type(storage))
+    if cls is None:
+        raise TypeError(
+            f"BootstrapReplayBuffer: storage must be a torchrl LazyTensorStorage or LazyMemmapStorage (or a "
+            f"BootstrapStorage / BootstrapMemmapStorage), got {type(storage).__name__}"
+        )
+    if len(storage) or getattr(storage, "_storage", None) is not None:
+        raise ValueError(
+            f"BootstrapReplayBuffer: storage= must be empty (it holds {len(storage)} transitions): the bootstrap "
+            "masks are drawn when transitions are added; pass a fresh storage, or use loads() to restore one"
+        )
+    if getattr(storage, "ndim", 1) != 1:
+        raise ValueError(f"BootstrapReplayBuffer: storage= must have ndim=1 (a flat [capacity] storage), got ndim={storage.ndim}")
+    if capacity is not None and capacity != storage.max_size:
+        raise ValueError(
+            f"BootstrapReplayBuffer: capacity={capacity} but the storage's max_size is {storage.max_size}; "
+            "pass one of them (capacity=None takes the storage's)"
+        )
+    storage.__class__ = cls  # the same object, with the bootstrap reads (a subclass: nothing else changes)
+    storage.keys = None if keys is None else [unravel_key(k) for k in keys]
+    storage.mask_codec = mask_codec
+    return storage
+
+
 class BootstrapReplayBuffer(TensorDictReplayBuffer):
     """Shared-storage bootstrapped replay memory; :meth:`sample` returns a member-aligned ``[K, M]`` batch.
 
@@ -431,8 +491,14 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
     ``bootstrap_mask[k]`` is True), plus their storage ``index`` ``[K, M]``.
 
     Keyword Args:
-        capacity (int): storage size (>= 1), shared by all members. Default 500_000 (Table II). When
-            full, the oldest transition (and its mask) is overwritten.
+        capacity (int, optional): storage size (>= 1), shared by all members. Default 500_000 (Table II),
+            or the ``storage``'s ``max_size``. When full, the oldest transition (and its mask) is overwritten.
+        storage (optional): where the transitions live: ``None`` (default) an in-memory
+            :class:`BootstrapStorage`; or an empty TorchRL ``LazyTensorStorage`` or ``LazyMemmapStorage``
+            (disk-backed, for a memory larger than RAM or big observations), which the buffer adopts (it
+            becomes a :class:`BootstrapStorage` / :class:`BootstrapMemmapStorage`, same object, same
+            settings). Masks, member-aligned sampling and the generators are the same whatever the
+            storage: a memmap-backed buffer samples bit for bit as the in-memory one.
         num_members (int): K (>= 1). Default 10.
         p_add (float): in (0, 1]. Default 0.5. ``p_add=1`` (masks all True) with ``num_members=1``
             is the DQN baseline's plain uniform replay.
@@ -446,9 +512,8 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             ``None`` (default) returns every stored key. Everything is stored either way; restricting
             the sample to what the loss reads (``loss.in_keys``) saves memory traffic per update.
         **kwargs: forwarded to :class:`~torchrl.data.TensorDictReplayBuffer` (e.g. ``transform``).
-            The buffer builds its own storage (a :class:`BootstrapStorage`), sampler, writer and
-            generator, and never prefetches (``prefetch`` is refused: a prefetch queue is pickled by
-            ``dumps``).
+            The buffer builds its own sampler, writer and generator, and never prefetches (``prefetch``
+            is refused: a prefetch queue is pickled by ``dumps``).
 
     >>> from tensordict import TensorDict
     >>> rb = BootstrapReplayBuffer(capacity=1000, num_members=4, batch_size=8, seed=0)
@@ -466,7 +531,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
     def __init__(
         self,
         *,
-        capacity: int = 500_000,
+        capacity: int | None = None,
         num_members: int = 10,
         p_add: float = 0.5,
         batch_size: int = 32,
@@ -475,26 +540,34 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         truncated_key: NestedKey = ("next", "truncated"),
         terminated_key: NestedKey = ("next", "terminated"),
         sample_keys: Sequence[NestedKey] | None = None,
+        storage=None,
         **kwargs,
     ) -> None:
-        capacity = _check_int("capacity", capacity, 1)
+        if capacity is not None:
+            capacity = _check_int("capacity", capacity, 1)
         num_members = _check_int("num_members", num_members, 1)
         p_add = _check_p_add(p_add)
         batch_size = _check_int("batch_size", batch_size, 1)
-        for forbidden in ("storage", "sampler", "generator", "writer", "prefetch"):
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+            raise TypeError(f"BootstrapReplayBuffer: seed must be None or an int, got {seed!r}")
+        for forbidden in ("sampler", "generator", "writer", "prefetch"):
             if forbidden in kwargs:
                 raise TypeError(f"BootstrapReplayBuffer builds its own {forbidden}; do not pass {forbidden}=")
         sample_seed, mask_seed = derived_seeds(seed)
         self.seed = seed
-        self.capacity = capacity
         self.num_members = num_members
         self.p_add = p_add
         self.drop_truncated = bool(drop_truncated)
         self.truncated_key = truncated_key
         self.terminated_key = terminated_key
         sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed)
+        if storage is None:
+            storage = BootstrapStorage(500_000 if capacity is None else capacity, keys=sample_keys, mask_codec=sampler)
+        else:
+            storage = _adopt_storage(storage, capacity, sample_keys, sampler)
+        self.capacity = storage.max_size
         super().__init__(
-            storage=BootstrapStorage(capacity, keys=sample_keys, mask_codec=sampler),
+            storage=storage,
             sampler=sampler,
             batch_size=batch_size,
             generator=_new_generator(sample_seed),
@@ -655,7 +728,7 @@ def _gather_rows(value: torch.Tensor, index: torch.Tensor, flat: torch.Tensor, v
 
 def make_bootstrap_replay_buffer(
     *,
-    capacity: int = 500_000,
+    capacity: int | None = None,
     num_members: int = 10,
     p_add: float = 0.5,
     batch_size: int = 32,

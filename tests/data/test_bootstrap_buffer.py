@@ -548,3 +548,61 @@ def test_loads_names_a_replay_memmap_of_the_wrong_size(tmp_path, change):
     fresh = BootstrapReplayBuffer(capacity=300, num_members=3, batch_size=8, seed=1)
     with pytest.raises(ValueError, match=r"observation\.memmap has .* needs 32400 bytes"):
         fresh.loads(path)
+
+
+# ------------------------------------------------------------------ issue 34, item 6: disk-backed replay
+@pytest.mark.parametrize("K", [3, 70])  # bit-packed masks, and the [K] bool masks of K > 63
+@pytest.mark.parametrize("keys", [None, ["observation", ("next", "reward"), "bootstrap_mask"]])
+def test_memmap_backed_buffer_samples_bit_for_bit_like_the_in_memory_one(tmp_path, K, keys):
+    from torchrl.data import LazyMemmapStorage
+
+    from rpf_torchrl.data import BootstrapMemmapStorage
+
+    def make(**kw):
+        return BootstrapReplayBuffer(num_members=K, batch_size=8, seed=3, sample_keys=keys, **kw)
+
+    mem = make(capacity=120)
+    disk = make(storage=LazyMemmapStorage(120, scratch_dir=tmp_path / "mm"))
+    assert isinstance(disk.storage, BootstrapMemmapStorage) and disk.capacity == 120
+    for step in range(5):  # 5 x 50 transitions: the circular writer wraps twice
+        trunc = torch.zeros(50, 1, dtype=torch.bool)
+        trunc[7 * step % 50] = True  # a timeout, dropped by both
+        assert torch.equal(mem.extend(transitions(50, start=50 * step, truncated=trunc)),
+                           disk.extend(transitions(50, start=50 * step, truncated=trunc)))
+        for _ in range(3):
+            a, b = mem.sample(), disk.sample()
+            assert set(a.keys(True, True)) == set(b.keys(True, True))
+            for key in a.keys(True, True):
+                assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+                assert type(b[key]) is torch.Tensor  # in memory, not a view of the file
+    assert torch.equal(mem.get_bootstrap_mask(), disk.get_bootstrap_mask())
+    assert any((tmp_path / "mm").rglob("*.memmap"))  # the data is on disk
+    # and a memmap buffer's dumps is restored by an in-memory one (the same folder format)
+    disk.dumps(tmp_path / "saved")
+    back = make(capacity=120)
+    back.loads(tmp_path / "saved")
+    for _ in range(3):
+        a, b = disk.sample(), back.sample()
+        assert all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
+
+
+def test_a_passed_storage_is_adopted_or_refused_with_the_fix():
+    from torchrl.data import LazyMemmapStorage, ListStorage
+
+    from rpf_torchrl.data import BootstrapStorage
+
+    rb = BootstrapReplayBuffer(num_members=2, batch_size=4, seed=0, storage=LazyTensorStorage(64))
+    assert isinstance(rb.storage, BootstrapStorage) and rb.capacity == 64
+    rb.extend(transitions(20))
+    assert rb.sample()["observation"].shape == (2, 4, 27)
+    assert BootstrapReplayBuffer(seed=0).capacity == 500_000  # the paper's default without a storage
+    with pytest.raises(ValueError, match="capacity=100 but the storage's max_size is 64"):
+        BootstrapReplayBuffer(capacity=100, storage=LazyMemmapStorage(64))
+    with pytest.raises(TypeError, match="storage must be a torchrl LazyTensorStorage or LazyMemmapStorage"):
+        BootstrapReplayBuffer(storage=ListStorage(10))
+    full = LazyTensorStorage(10)
+    full.set(torch.arange(3), TensorDict(a=torch.zeros(3), batch_size=[3]))
+    with pytest.raises(ValueError, match="storage= must be empty"):
+        BootstrapReplayBuffer(storage=full)
+    with pytest.raises(ValueError, match="ndim=1"):
+        BootstrapReplayBuffer(storage=LazyTensorStorage(10, ndim=2))
