@@ -253,7 +253,9 @@ class BootstrapSampler(Sampler):
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         n = len(storage)
         if n == 0:
-            raise RuntimeError("Cannot sample from an empty BootstrapReplayBuffer.")
+            raise RuntimeError("Cannot sample from an empty BootstrapReplayBuffer: extend it with transitions first")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"sample: batch_size (M, transitions per member) must be an int >= 1, got {batch_size!r}")
         K, M = self.num_members, int(batch_size)
         stored = self._stored_masks(storage)
         C = self._candidates(M)
@@ -408,7 +410,15 @@ class _BootstrapReads:
         if not isinstance(index, torch.Tensor) or index.dtype == torch.bool or self._storage is None:
             data = super().get(index).select(*self._read_keys(), strict=False)
         else:
-            data = TensorDict(gather_keys(self.leaf, self._read_keys(), index), batch_size=index.shape)
+            keys = self._read_keys()
+            gathered = gather_keys(self.leaf, keys, index)
+            if len(gathered) != len(keys) and self.keys is not None:
+                missing = [k for k in keys if k not in gathered]
+                raise KeyError(
+                    f"sample_keys {missing} are not stored (stored: {sorted(map(str, self.stored_keys()))}); "
+                    "set rb.sample_keys to stored keys (None returns every one)"
+                )
+            data = TensorDict(gathered, batch_size=index.shape)
         if codec is not None and codec.packed and codec.storage_key in data.keys():
             data.set(MASK_KEY, codec.decode(data.pop(codec.storage_key)))
         return data
@@ -622,12 +632,41 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             return torch.zeros(0, dtype=torch.long)
         # shallow copy: our keys never land in the caller's td; a mask from an earlier sample is dropped
         data = data.exclude(MASK_KEY, BITS_KEY)
+        self._check_layout(data)
         sampler = self.sampler
         data.set(sampler.storage_key, sampler.encode(sampler.draw_masks(n)))
         return super().extend(data, update_priority=False)
 
+    def _check_layout(self, data: TensorDictBase) -> None:
+        """Refuse a batch whose keys, per-transition shapes or dtypes differ from the stored ones (TorchRL's
+        storage would drop a new key, leave a missing one stale in its slot, or fail naming no key)."""
+        stored = self.storage._storage if isinstance(self.storage, _BootstrapReads) else None
+        if stored is None:
+            return
+        skip = {"index", MASK_KEY, BITS_KEY}
+        have = {k: v for k, v in stored.items(True, True) if k not in skip}
+        new = {k: v for k, v in data.items(True, True) if k not in skip}
+        if have.keys() != new.keys():
+            lacks = sorted(map(str, have.keys() - new.keys()))
+            extra = sorted(map(str, new.keys() - have.keys()))
+            raise KeyError(
+                f"{type(self).__name__}.extend: the batch's keys differ from the stored transitions' "
+                f"(missing {lacks}, new {extra}); every transition must carry the same keys (a new buffer for another layout)"
+            )
+        for key, value in new.items():
+            old = have[key]
+            if value.shape[1:] != old.shape[1:] or value.dtype != old.dtype:
+                raise ValueError(
+                    f"{type(self).__name__}.extend: {key!r} is {value.dtype} {list(value.shape[1:])} per transition, "
+                    f"the stored ones {old.dtype} {list(old.shape[1:])}; store transitions of one layout"
+                )
+
     def add(self, data: TensorDictBase) -> int:
         """Store one transition (batch ``[]``); same rules as :meth:`extend`. Returns its index or -1 if dropped."""
+        if not isinstance(data, TensorDictBase) or data.batch_dims != 0:
+            what = list(data.batch_size) if isinstance(data, TensorDictBase) else type(data).__name__
+            raise ValueError(f"{type(self).__name__}.add stores one transition (a TensorDict of batch []), got {what}: "
+                             "use extend for a batch")
         index = self.extend(data.unsqueeze(0))
         return int(index[0]) if index.numel() else -1
 

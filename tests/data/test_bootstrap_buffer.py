@@ -606,3 +606,39 @@ def test_a_passed_storage_is_adopted_or_refused_with_the_fix():
         BootstrapReplayBuffer(storage=full)
     with pytest.raises(ValueError, match="ndim=1"):
         BootstrapReplayBuffer(storage=LazyTensorStorage(10, ndim=2))
+
+
+# ------------------------------------------------------------------ issue 34, item 7: misuse, one line naming the fix
+def test_misuse_of_the_buffer_gives_one_line_errors_naming_the_key_or_argument():
+    rb = BootstrapReplayBuffer(capacity=50, num_members=3, batch_size=4, seed=0)
+    rb.extend(transitions(10))
+    changed_obs = transitions(5)
+    changed_obs["observation"] = torch.zeros(5, 26)
+    changed_dtype = transitions(5)
+    changed_dtype["observation"] = torch.zeros(5, 27, dtype=torch.float64)
+    picky = BootstrapReplayBuffer(capacity=50, num_members=3, batch_size=4, seed=0, sample_keys=["obs"])
+    picky.extend(transitions(10))
+    cases = [
+        # used to store all 5 and return the first index
+        (lambda: rb.add(transitions(5)), ValueError, r"add stores one transition .*got \[5\]: use extend"),
+        # used to fail in torch naming no key
+        (lambda: rb.extend(changed_obs), ValueError, r"'observation' is torch.float32 \[26\] per transition, the stored ones torch.float32 \[27\]"),
+        (lambda: rb.extend(changed_dtype), ValueError, r"'observation' is torch.float64 \[27\] per transition"),
+        # used to be silent: a missing key left the slot's old value, a new key was dropped
+        (lambda: rb.extend(transitions(5).exclude("action")), KeyError, r"missing \['action'\], new \[\]"),
+        (lambda: rb.extend(transitions(5).set("extra", torch.zeros(5))), KeyError, r"missing \[\], new \['extra'\]"),
+        # used to be a torch max() error, a math domain error, and int(2.5) silently
+        (lambda: rb.sample(0), ValueError, "batch_size .* must be an int >= 1, got 0"),
+        (lambda: rb.sample(-1), ValueError, "must be an int >= 1, got -1"),
+        (lambda: rb.sample(2.5), ValueError, "must be an int >= 1, got 2.5"),
+        # used to return only 'index'
+        (lambda: picky.sample(), KeyError, r"sample_keys \[.*obs.*\] are not stored"),
+        (lambda: BootstrapReplayBuffer(seed="1"), TypeError, "seed must be None or an int"),
+        (lambda: BootstrapReplayBuffer(capacity=50, num_members=3).sample(), RuntimeError, "empty .*extend it"),
+    ]
+    for call, err, match in cases:
+        with pytest.raises(err, match=match) as info:
+            call()
+        assert "\n" not in str(info.value), str(info.value)
+    assert len(rb) == 10  # nothing was stored by the refused calls
+    assert rb.add(transitions(1)[0]) == 10
