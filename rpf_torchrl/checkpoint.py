@@ -52,6 +52,7 @@ RESUMABLE_KEYS = frozenset({
     "training.total_steps",
     "training.stop_after_steps",
     "training.checkpoint_interval",  # when checkpoints are written changes no number (tests/test_train.py)
+    "training.snapshot_steps",  # which agent files are kept changes no number (tests/test_snapshots.py)
     "training.resume",
     "logger.progress_bar",
     "logger.log_interval",

@@ -114,6 +114,7 @@ class TrainingConfig:
     stop_after_steps: Optional[int] = None
     num_threads: int = 1
     seeds: Optional[List[int]] = None
+    snapshot_steps: List[int] = field(default_factory=list)  # steps at which to keep agent.pt in snapshots/<step>/
 
     def __post_init__(self) -> None:
         if self.seeds is not None:
@@ -143,6 +144,16 @@ class TrainingConfig:
             )
         if self.stop_after_steps is not None:
             _check(self.stop_after_steps >= 1, "training.stop_after_steps", self.stop_after_steps, "[1, inf) or null")
+        snaps = list(self.snapshot_steps)
+        _check(all(isinstance(x, int) and not isinstance(x, bool) and 1 <= x <= self.total_steps for x in snaps)
+               and snaps == sorted(set(snaps)), "training.snapshot_steps", snaps,
+               f"sorted, distinct steps in [1, training.total_steps={self.total_steps}]")
+        off = [x for x in snaps if x % batch]
+        if off:
+            raise ValueError(
+                f"training.snapshot_steps={snaps}: {off[0]} is not a multiple of training.num_envs * "
+                f"training.steps_per_collect = {batch} (the run passes it at {-(-off[0] // batch) * batch})"
+            )
 
 
 @dataclass

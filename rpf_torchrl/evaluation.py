@@ -32,6 +32,7 @@ import torch
 
 from rpf_torchrl.config import AgentConfig, Config, EvaluationConfig
 from rpf_torchrl.envs import ACTION_NAMES, OBS_FEATURES, IntersectionConfig, IntersectionEnv
+from rpf_torchrl.factory import make_network
 from rpf_torchrl.modules import EnsembleQNetwork, make_gated_actor
 from rpf_torchrl.modules.actors import _masked_argmax  # the gated actor's own choice of the recommended action
 
@@ -392,8 +393,6 @@ def read_agent_file(path: str | os.PathLike) -> dict:
 def load_agent(path: str | os.PathLike) -> tuple[EnsembleQNetwork, Config]:
     """Load an ``agent.pt`` written by training (networks only) and the config that built it
     (:func:`read_agent_file`: ``weights_only=True``); :class:`AgentFileError` names a bad file."""
-    from rpf_torchrl.train import make_network
-
     path = Path(path)
     if path.is_dir():
         path = path / "agent.pt"

@@ -7,9 +7,14 @@
   its checkpoint;
 * ``evaluate``: :func:`~rpf_torchrl.evaluation.evaluate_agent` on each run's ``agent.pt`` (in
   distribution with and without the criterion, c_v^safe = 0.2 and the suggested value; the OOD sweep
-  10..20 m/s), written as ``evaluation.json`` next to it;
+  10..20 m/s), written as ``evaluation.json`` next to it, and on every milestone: each snapshot
+  ``<run>/snapshots/<step>/agent.pt`` that ``training.snapshot_steps`` kept (:func:`find_milestones`),
+  its ``evaluation.json`` beside it;
 * ``summarize``: ``summary.json`` (the shape below), ``per_seed.csv``, the figures and one small
-  RPF and one DQN agent under ``outputs/paper/``.
+  RPF and one DQN agent under ``outputs/paper/``, and the same (without agents) for every milestone
+  under ``outputs/paper/milestones/<step>/`` (:func:`summarize_milestones`).
+
+The analyses that the claims rest on are :mod:`rpf_torchrl.analysis`, the script's other stages.
 
 ``summary.json``::
 
@@ -72,27 +77,103 @@ def find_runs(folder: str | Path, *, min_step: int | None = None) -> dict[str, d
     return runs
 
 
+def _evaluate_folder(run: Path, *, episodes: int | None, force: bool) -> Path | None:
+    """Evaluate the ``agent.pt`` in ``run`` (a run folder or a snapshot folder) into ``evaluation.json``
+    beside it, unless it is already evaluated at the same step; returns the file written or ``None``."""
+    net, cfg = load_agent(run)
+    step = agent_step(run)
+    out = run / "evaluation.json"
+    if out.exists() and not force and json.loads(out.read_text()).get("step") == step:
+        return None
+    if episodes is not None:
+        cfg.evaluation.num_episodes = episodes
+    result = evaluate_agent(net, cfg)
+    result["step"] = step
+    write_results(result, run)
+    print(f"evaluated {run} at step {step}", flush=True)
+    return out
+
+
 def evaluate_runs(
-    folder: str | Path, *, episodes: int | None = None, force: bool = False, min_step: int | None = None
+    folder: str | Path, *, episodes: int | None = None, force: bool = False, min_step: int | None = None,
+    milestone: int | None = None, milestones: bool = True,
 ) -> list[Path]:
     """Evaluate every run's final agent (skipping those already evaluated at the same step, and with
-    ``min_step`` those not yet at that step)."""
+    ``min_step`` those not yet at that step), then every milestone :func:`find_milestones` finds (each
+    snapshot's ``evaluation.json`` beside it; ``milestones=False``: none). With ``milestone``, only the
+    snapshots of that step (``ValueError`` if there are none)."""
     written = []
-    for agent, seeds in find_runs(folder, min_step=min_step).items():
-        for seed, run in sorted(seeds.items()):
-            net, cfg = load_agent(run)
-            step = agent_step(run)
-            out = run / "evaluation.json"
-            if out.exists() and not force and json.loads(out.read_text()).get("step") == step:
-                continue
-            if episodes is not None:
-                cfg.evaluation.num_episodes = episodes
-            result = evaluate_agent(net, cfg)
-            result["step"] = step
-            write_results(result, run)
-            written.append(out)
-            print(f"evaluated {run} at step {step}", flush=True)
+    if milestone is None:
+        for agent, seeds in find_runs(folder, min_step=min_step).items():
+            for seed, run in sorted(seeds.items()):
+                if (out := _evaluate_folder(run, episodes=episodes, force=force)) is not None:
+                    written.append(out)
+    if milestone is not None or milestones:
+        found = find_milestones(folder, milestone=milestone)
+        for step, runs in found.items():
+            for agent, seeds in runs.items():
+                for seed, snap in sorted(seeds.items()):
+                    if (out := _evaluate_folder(snap, episodes=episodes, force=force)) is not None:
+                        written.append(out)
     return written
+
+
+def find_milestones(folder: str | Path, *, milestone: int | None = None) -> dict[int, dict[str, dict[int, Path]]]:
+    """``{step: {agent: {seed: snapshot_folder}}}`` for every ``<agent>_seed<seed>/snapshots/<step>/agent.pt``
+    below ``folder`` (``training.snapshot_steps``), steps ascending; with ``milestone``, only that step, and
+    ``ValueError`` if no run has a snapshot there."""
+    found: dict[int, dict[str, dict[int, Path]]] = {}
+    for agent, seeds in find_runs(folder).items():
+        for seed, run in seeds.items():
+            for snap in (run / "snapshots").glob("*/agent.pt"):
+                if snap.parent.name.isdigit() and (milestone is None or int(snap.parent.name) == milestone):
+                    found.setdefault(int(snap.parent.name), {}).setdefault(agent, {})[seed] = snap.parent
+    if milestone is not None and not found:
+        raise ValueError(f"no snapshots/{milestone}/agent.pt under {folder}: train with "
+                         f"training.snapshot_steps=[{milestone}] (or pick a step that has one)")
+    return {step: {a: dict(sorted(s.items())) for a, s in found[step].items()} for step in sorted(found)}
+
+
+def _copy_rows_up_to(src: Path, dst: Path, step: int) -> None:
+    """Copy a step-keyed CSV (``metrics.csv``, ``train_log.csv``) keeping the header and the rows up to ``step``."""
+    if not src.is_file():
+        return
+    lines = src.read_text().splitlines(keepends=True)
+    dst.write_text("".join(lines[:1] + [ln for ln in lines[1:] if ln.strip() and float(ln.split(",", 1)[0]) <= step]))
+
+
+def summarize_milestones(folder: str | Path, out_dir: str | Path, *, milestone: int | None = None) -> dict[int, dict[str, Any]]:
+    """:func:`summarize` each milestone (every snapshot step found, or only ``milestone``) into
+    ``<out_dir>/milestones/<step>/``: the snapshots' evaluations, the training curves up to that step, the
+    figures; no shipped agents. A milestone whose snapshots are not all evaluated is skipped (named on
+    stdout), or refused when asked for by ``milestone``."""
+    import shutil
+    import tempfile
+
+    summaries = {}
+    for step, runs in find_milestones(folder, milestone=milestone).items():
+        evals = [snap / "evaluation.json" for seeds in runs.values() for snap in seeds.values()]
+        missing = [e for e in evals if not e.is_file() or json.loads(e.read_text()).get("step") != step]
+        if missing:
+            if milestone is not None:
+                raise FileNotFoundError(f"{missing[0]} is missing or of another step: run the 'evaluate' stage first")
+            print(f"skipping milestone {step}: {missing[0]} is missing (run the 'evaluate' stage)", flush=True)
+            continue
+        with tempfile.TemporaryDirectory(prefix=f"milestone_{step}_") as tmp:
+            for agent, seeds in runs.items():
+                for seed, snap in seeds.items():
+                    view = Path(tmp) / f"{agent}_seed{seed}"
+                    view.mkdir()
+                    for name in ("agent.pt", "evaluation.json", "evaluation.csv"):
+                        if (snap / name).is_file():
+                            shutil.copy(snap / name, view / name)
+                    run = snap.parent.parent
+                    for name in ("metrics.csv", "train_log.csv"):
+                        _copy_rows_up_to(run / name, view / name, step)
+            out = Path(out_dir) / "milestones" / str(step)
+            summaries[step] = summarize(tmp, out)
+            shutil.rmtree(out / "agents", ignore_errors=True)  # the shipped agents come with the final results only
+    return summaries
 
 
 def _mean_std(values: list[float]) -> dict[str, float]:
@@ -463,5 +544,5 @@ def results_tables(out_dir: str | Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["VARIANTS", "VARIANT_LABELS", "agent_step", "claims_report", "evaluate_runs", "find_runs", "results_tables",
-           "steps_label", "summarize"]
+__all__ = ["VARIANTS", "VARIANT_LABELS", "agent_step", "claims_report", "evaluate_runs", "find_milestones", "find_runs",
+           "results_tables", "steps_label", "summarize", "summarize_milestones"]

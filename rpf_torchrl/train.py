@@ -15,6 +15,7 @@ A run folder holds:
 * ``metrics.csv`` — one row per evaluation (``step`` and every ``eval/`` metric), rewritten atomically;
 * ``train_log.csv`` — one row per ``logger.log_interval`` steps (``train/`` and ``time/`` metrics);
 * ``agent.pt`` — the networks only (small), with the config, for :mod:`rpf_torchrl.evaluation`;
+* ``snapshots/<step>/agent.pt`` — the same file as it was at each step of ``training.snapshot_steps``;
 * ``checkpoint/`` — everything needed to resume exactly (networks, target, optimiser, replay buffer,
   counters, every RNG, the environments' state and the carried current step), as versioned folders
   and an atomic pointer (:class:`~rpf_torchrl.checkpoint.CheckpointStore`: tensors + JSON, no pickle);
@@ -64,6 +65,7 @@ from rpf_torchrl.checkpoint import (
 from rpf_torchrl.config import AgentConfig, Config, run_name, to_config
 from rpf_torchrl.data import PopulationReplayBuffer
 from rpf_torchrl.envs import IntersectionEnv, SampleEnsembleMember
+from rpf_torchrl.factory import SEED_OFFSETS, make_network  # re-exported: rpf_torchrl.train.make_network
 from rpf_torchrl.modules import (
     EnsembleQNetwork,
     GroupedRNG,
@@ -92,11 +94,6 @@ LOSS_KEYS = (
     ("next", "observation"), ("next", "action_mask"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
 )
 
-#: Offsets of the derived seeds from the run's seed (one place for every RNG of a run). The network is
-#: initialised from the global torch RNG seeded with ``seed + SEED_OFFSETS["network"]``.
-SEED_OFFSETS = {"env": 0, "replay": 1, "member": 2, "network": 0, "explore": 4}
-
-
 def seed_everything(seed: int) -> None:
     """Seed Python's, NumPy's and torch's global RNGs (the env, buffer and member sampler have their own)."""
     random.seed(seed)
@@ -119,26 +116,6 @@ def make_env(cfg: Config, *, num_envs: int, seeds: list[int]) -> TransformedEnv:
                                  seed=[s + SEED_OFFSETS["member"] for s in seeds])
         )
     return env
-
-
-def make_network(agent: AgentConfig, *, seed: int | None = None) -> EnsembleQNetwork:
-    """The ensemble Q-network of one agent (K=1, beta=0 for DQN); with ``seed``, initialised from the
-    global torch RNG seeded with ``seed + SEED_OFFSETS["network"]`` (the caller's RNG state is kept)."""
-    net = agent.network
-    kwargs = dict(
-        num_members=agent.num_members,
-        prior_scale=agent.prior_scale,
-        slot_hidden=list(net.slot_hidden),
-        ego_hidden=net.ego_hidden,
-        joint_hidden=net.joint_hidden,
-        dueling=net.dueling,
-        init=net.init,
-    )
-    if seed is None:
-        return EnsembleQNetwork(**kwargs)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed + SEED_OFFSETS["network"])
-        return EnsembleQNetwork(**kwargs)
 
 
 def make_actor(net: EnsembleQNetwork, agent: AgentConfig, *, seeds: list[int] | None = None):
@@ -645,6 +622,11 @@ class Trainer:
                 if self.steps // ecfg.interval > prev // ecfg.interval or self.steps >= tcfg.total_steps:
                     rows = self.evaluate()
                     bar.set_postfix(success="/".join(f"{r['eval/success_rate']:.2f}" for r in rows))
+                if any(prev < s <= self.steps for s in tcfg.snapshot_steps):  # before the checkpoint: a resume redoes it
+                    for i, d in enumerate(self.dirs):  # networks only, as agent.pt: <run>/snapshots/<step>/agent.pt
+                        (d / "snapshots" / str(self.steps)).mkdir(parents=True, exist_ok=True)
+                        save_agent(d / "snapshots" / str(self.steps) / "agent.pt", self.net.agent(i),
+                                   single_run_config(self.cfg, self.seeds[i]), self.steps)
                 if log_due:
                     last_log_time, last_log_steps = time.perf_counter(), self.steps  # windows exclude evaluations
                 if (self.steps // tcfg.checkpoint_interval > prev // tcfg.checkpoint_interval

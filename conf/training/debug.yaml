@@ -14,3 +14,4 @@ resume: true               # continue from an existing checkpoint
 stop_after_steps: null     # stop early as if killed (tests)
 num_threads: 1             # torch threads
 seeds: null                # a population's seeds (null: the single seed `seed`)
+snapshot_steps: []         # networks-only agent files kept at these steps, <run>/snapshots/<step>/agent.pt

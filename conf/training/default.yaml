@@ -14,3 +14,4 @@ resume: true               # continue from the run folder's checkpoint if there 
 stop_after_steps: null     # stop (as if killed) after this many steps, without a final checkpoint; for tests
 num_threads: 1             # torch intra-op threads per run (a multirun of 2 jobs uses both cores)
 seeds: null                # a population: train these seeds in lockstep in one process (overrides seed), e.g. [0,1,2,3,4]
+snapshot_steps: []         # keep a networks-only agent.pt at these steps in <run>/snapshots/<step>/, e.g. [500000,1000000,2000000]
