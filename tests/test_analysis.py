@@ -235,3 +235,18 @@ def test_the_cli_names_bad_input_in_one_line(sweep, tmp_path, argv, message):
     with pytest.raises(SystemExit) as e:
         _reproduce_main()(argv)
     assert str(e.value).startswith(message.format(tmp=tmp_path)) and "\n" not in str(e.value)
+
+
+def test_fallback_on_the_committed_results_agrees_with_their_summary():
+    """The shipped 3M evaluations (outputs/paper/evaluations): the stage's tally is summary.json's."""
+    paper = ROOT / "outputs" / "paper"
+    result = an.fallback_timing(an.evaluation_files([paper / "evaluations"]))
+    (row,) = result["steps"]
+    assert row["step"] == 3_000_000 and row["seeds"] == [0, 1, 2, 3, 4]
+    summary = json.loads((paper / "summary.json").read_text())
+    tally = summary["beyond_paper"]["gated_collisions"]["gated"]
+    assert row["gated"]["collisions"] == tally["collisions"]
+    assert row["gated"]["plain_outcome"] == {k: v for k, v in tally["plain_outcome"].items() if v}
+    assert row["gated"]["fallback_could_not_stop"] == tally["fallback_could_not_stop"]
+    rates = summary["in_distribution"]["rpf_gated"]["collision_rate"]["mean"]
+    assert row["collisions"]["gated"]["total"] == round(rates * row["episodes"])
