@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Categorical, Composite
+from torchrl.data import Categorical, Composite, MultiOneHot, OneHot
 from torchrl.envs.transforms import Transform
 
 __all__ = ["SampleEnsembleMember"]
@@ -72,7 +72,7 @@ class SampleEnsembleMember(Transform):
         self.num_members = num_members
         self.ensemble_index_key = ensemble_index_key
         self.action_value_key = action_value_key
-        self._action_shapes: dict = {}
+        self._action_shapes: dict | None = None  # the env's action specs below this transform (lazily)
         self.set_seed(seed)
 
     # ---------------------------------------------------------------- randomness
@@ -156,15 +156,31 @@ class SampleEnsembleMember(Transform):
                 f"the actor's {key!r} has {value.shape[-2]} members (shape {list(value.shape)}): set "
                 f"num_members={value.shape[-2]}, the network's num_members"
             )
-        for action_key, (shape, what) in self._action_shapes.items():
+        if self._action_shapes is None:  # the specs were not built yet (e.g. env.step before any spec access)
+            try:
+                parent = self.parent
+                self._action_shapes = {} if parent is None else self._snapshot(parent.full_action_spec)
+            except Exception:  # no parent to read (a detached transform): nothing to check against
+                self._action_shapes = {}
+        for action_key, (shape, what, one_hot) in self._action_shapes.items():
             action = tensordict.get(action_key, None)
-            if action is not None and action.shape != shape:
+            # a one-hot action must have the spec's shape; an index only its size (an env may squeeze [*B, 1])
+            if action is not None and (action.shape != shape if one_hot else action.numel() != shape.numel()):
                 raise ValueError(
                     f"the policy wrote {action_key!r} of shape {list(action.shape)} ({action.dtype}) but the env's "
                     f"action spec is {what} of shape {list(shape)}: build the actor with action_spec=env.action_spec "
                     f"(e.g. make_thompson_actor(net, action_spec=env.action_spec)) so it writes the env's encoding"
                 )
         return tensordict
+
+    @staticmethod
+    def _snapshot(actions: Composite) -> dict:
+        # {action key: (shape, description, one-hot?)} of a full action spec
+        return {
+            k: (spec.shape, type(spec).__name__ + (f"(n={spec.space.n})" if hasattr(spec.space, "n") else ""),
+                isinstance(spec, (OneHot, MultiOneHot)))
+            for k, spec in actions.items(True, True)
+        }
 
     def _spec(self, shape, device) -> Categorical:
         return Categorical(self.num_members, shape=shape, dtype=torch.int64, device=device)
@@ -177,10 +193,7 @@ class SampleEnsembleMember(Transform):
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         actions = input_spec.get("full_action_spec", None)
         if actions is not None:  # what the env below expects (checked in _inv_call); a snapshot, specs are mutable
-            self._action_shapes = {
-                k: (spec.shape, type(spec).__name__ + (f"(n={spec.space.n})" if hasattr(spec.space, "n") else ""))
-                for k, spec in actions.items(True, True)
-            }
+            self._action_shapes = self._snapshot(actions)
         if input_spec["full_state_spec"] is None:
             input_spec["full_state_spec"] = Composite(shape=input_spec.shape, device=input_spec.device)
         input_spec["full_state_spec", self.ensemble_index_key] = self._spec(

@@ -137,3 +137,32 @@ def test_a_reset_of_no_row_keeps_every_index_and_draws_nothing(seed, make_env):
     out = env.reset(td)
     assert torch.equal(out["ensemble_index"], td["ensemble_index"])
     assert all(torch.equal(a, b) for a, b in zip(t.get_extra_state()["generator_state"], state))
+
+
+def test_issue34_the_transform_checks_the_policys_output_before_the_env_steps(mock_env_cls):
+    """K of the actor's action_value against num_members, and the action's encoding against the env's spec."""
+    from torchrl.envs import TransformedEnv
+
+    env = TransformedEnv(mock_env_cls(batch_size=(4,)), SampleEnsembleMember(num_members=3, seed=0))
+    td = env.reset()
+    td["action"] = torch.zeros(4, dtype=torch.int64)
+    td["action_value"] = torch.zeros(4, 5, 6)
+    with pytest.raises(ValueError, match=r"num_members=3\) draws members 0\.\.2, but the actor's 'action_value' has 5 "
+                                         r"members .*set num_members=5"):
+        env.step(td.clone())
+    td["action_value"] = torch.zeros(4, 3, 6)
+    env.step(td.clone())  # matching K
+    td["action_value"] = torch.zeros(4, 6)  # not an ensemble's [*B, K, A] (e.g. TorchRL's QValueActor): not checked
+    env.step(td.clone())
+    td = td.exclude("action_value")
+    td["action"] = torch.zeros(4, 1, dtype=torch.int64)  # an index of the spec's size: the env's to read
+    env.step(td.clone())
+    td["action"] = torch.zeros(4, 7, dtype=torch.int64)  # a one-hot action for an integer spec
+    with pytest.raises(ValueError, match=r"'action' of shape \[4, 7\] .*Categorical\(n=7\) of shape \[4\]: build the "
+                                         r"actor with action_spec=env\.action_spec"):
+        env.step(td.clone())
+    # no action_value_key: K is not checked
+    env = TransformedEnv(mock_env_cls(batch_size=(4,)), SampleEnsembleMember(num_members=3, action_value_key=None))
+    td = env.reset()
+    td["action"], td["action_value"] = torch.zeros(4, dtype=torch.int64), torch.zeros(4, 5, 6)
+    env.step(td)
