@@ -89,3 +89,18 @@ def test_check_env_specs_of_the_bare_env():
     torch.manual_seed(0)
     check_env_specs(IntersectionEnv(seed=0), seed=0)
     check_env_specs(IntersectionEnv(batch_size=[3], seed=0), seed=0)
+
+
+@pytest.mark.parametrize("batch", [[], [16]])
+def test_egreedy_module_with_the_env_spec_as_it_is(batch):
+    """``EGreedyModule(spec=env.action_spec)`` (the batched spec of a batched env too): random actions
+    are legal (it writes the mask into the spec it holds; the env's equality and rand_action ignore it)."""
+    torch.manual_seed(0)
+    env = IntersectionEnv(batch_size=batch, seed=2, n_vehicles_min=1, n_vehicles_max=1)
+    value = QValueActor(_qnet(), in_keys=["observation"], spec=env.action_spec_unbatched, action_mask_key="action_mask")
+    explore = EGreedyModule(spec=env.action_spec, action_mask_key="action_mask", eps_init=1.0, eps_end=1.0)
+    with set_exploration_type(ExplorationType.RANDOM):
+        data = env.rollout(40, TensorDictSequential(value, explore), break_when_any_done=False)
+    assert bool(data["action_mask"].gather(-1, data["action"].unsqueeze(-1)).all())
+    assert set(data["action"].unique().tolist()) == {0, 1, 2, FALLBACK_ACTION}  # one vehicle: follow car 2..4 masked
+    check_env_specs(env, seed=0)
