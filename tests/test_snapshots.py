@@ -103,3 +103,26 @@ def test_an_absent_or_unevaluated_milestone_is_named(runs, tmp_path):
         evaluate_runs(runs / "sweep", milestone=450)
     with pytest.raises(ValueError, match="no snapshots/150/agent.pt under"):
         summarize_milestones(runs / "plain", tmp_path, milestone=150)
+
+
+def _reproduce_main():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("reproduce_script", Path(__file__).resolve().parents[1] / "scripts" / "reproduce.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+def test_the_cli_evaluates_and_summarises_one_milestone(runs, tmp_path, capsys):
+    main = _reproduce_main()
+    sweep = str(runs / "sweep")
+    main(["evaluate", "--sweep-dir", sweep, "--milestone", "150"])
+    main(["summarize", "--sweep-dir", sweep, "--out", str(tmp_path), "--milestone", "150"])
+    assert f"wrote {tmp_path}/milestones/150/summary.json" in capsys.readouterr().out
+    assert not (tmp_path / "summary.json").exists()  # --milestone: that milestone only, not the final results
+    assert sorted(p.name for p in (tmp_path / "milestones").iterdir()) == ["150"]
+    with pytest.raises(SystemExit) as e:
+        main(["summarize", "--sweep-dir", sweep, "--out", str(tmp_path), "--milestone", "450"])
+    assert str(e.value).startswith("error: no snapshots/450/agent.pt under") and "\n" not in str(e.value)
