@@ -673,14 +673,12 @@ def format_ablation(result: dict[str, Any]) -> str:
 
 def plot_ablation(groups: dict[str, Path], path: str | Path, *, until: int) -> None:
     """The test time-out rate against the training step, mean ± std over each group's seeds, up to ``until``."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: no global matplotlib state is touched
 
     from rpf_torchrl.plotting import load_sweep, seed_matrix
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.subplots()
     for label, folder in groups.items():
         (_, runs), = load_sweep(folder).items()
         steps, values = seed_matrix(runs, "eval/timeout_rate")
@@ -695,7 +693,6 @@ def plot_ablation(groups: dict[str, Path], path: str | Path, *, until: int) -> N
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 # ------------------------------------------------------------------------------------ the CLI's stages

@@ -191,7 +191,7 @@ def test_prior_spread_depends_on_the_init():
         an.prior_spread(["he"], num_envs=2, decisions=1)
 
 
-def test_ablation_table_reads_each_groups_curves(sweep):
+def test_ablation_table_reads_each_groups_curves(sweep, tmp_path):
     groups = an.parse_groups([f"RPF={sweep / 'rpf'}", f"DQN={sweep / 'dqn'}"])
     result = an.ablation_table(groups, steps=[150, 300])
     rpf = next(r for r in result["rows"] if r["group"] == "RPF")
@@ -203,6 +203,9 @@ def test_ablation_table_reads_each_groups_curves(sweep):
     assert [r["seeds"] for r in result["rows"] if r["group"] == "RPF"] == [[0, 1], [0]]  # and the seeds all share
     assert "cv_mean" not in next(r for r in result["rows"] if r["group"] == "DQN")
     assert "| RPF | 0,1 |" in an.format_ablation(result)
+    data, text = an.run_stage("ablation", [], groups=[f"RPF={sweep / 'rpf'}"], steps=[150, 300],
+                              figure=tmp_path / "timeouts.png")
+    assert (tmp_path / "timeouts.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and "| RPF | 0,1 |" in text
 
 
 def test_ablation_rejects_bad_groups(sweep, tmp_path):
