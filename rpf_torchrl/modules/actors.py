@@ -229,6 +229,9 @@ class ThompsonQValueModule(_KeyedModule):
     All constructor args are keyword-only: the key names (remap later with :meth:`set_keys`) and the
     env's ``action_spec`` (optional; with a ``OneHot`` spec the action is written one-hot).
 
+    A missing ``ensemble_index`` raises ``KeyError`` naming :class:`~rpf_torchrl.envs.SampleEnsembleMember`,
+    the transform that writes it; an index outside ``[0, K)`` or of a non-integer dtype ``ValueError``.
+
     >>> from tensordict import TensorDict
     >>> q_BKA = torch.tensor([[[0., 1., 2.], [5., 1., 0.]]])          # B=1, K=2, A=3
     >>> td = TensorDict(action_value=q_BKA, ensemble_index=torch.tensor([1]),
@@ -322,8 +325,12 @@ class ConfidenceGatedQValueModule(_KeyedModule):
     Args (keyword-only): ``cv_safe`` (> 0, paper: 0.2), ``fallback_action`` (6, the intersection's a_safe;
     pass another env's own), ``eps`` (> 0), the key names above (``None`` for
     ``cv_key``/``action_cv_key``/``fallback_used_key`` skips writing it) and the env's ``action_spec``
-    (optional, ``Categorical`` or ``OneHot``): ``fallback_action`` is checked against it, and with a
-    ``OneHot`` spec the action is written one-hot.
+    (optional, ``Categorical``, ``OneHot`` or a ``Composite`` holding the action): ``fallback_action`` is
+    checked against it here, and with a ``OneHot`` spec the action is written one-hot. Without a spec the
+    action is the integer index (the module alone checks nothing more; :func:`make_gated_actor` does).
+
+    A missing ``action_value`` / ``action_mask`` raises ``KeyError`` naming the key and the fix; a mask of
+    the wrong width, or not 0/1, ``ValueError``.
 
     >>> from tensordict import TensorDict
     >>> q_BKA = torch.tensor([[[1.0, 2.0], [1.2, 4.0]],   # cv = [0.0909, 0.3333]: action 1 rejected
@@ -605,9 +612,10 @@ def make_dqn_actor(
     the :class:`~torchrl.modules.EGreedyModule` is then ``actor[-1].module``. Under
     ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the ε step is skipped (greedy test policy).
     ε is a buffer, so it is in ``actor.state_dict()``. Another env: pass its ``action_spec``
-    (``Categorical`` or ``OneHot``: with ``OneHot`` greedy and random actions are one-hot) and its
-    ``fallback_action`` (checked against the spec; taken only in a row with no available action), and
-    ``action_mask_key=None`` if it has no mask (every action available).
+    (``Categorical`` or ``OneHot``: with ``OneHot`` greedy and random actions are one-hot; required for a
+    network that is not the intersection's) and its ``fallback_action`` (checked against the spec when
+    the actor is built; taken only in a row with no available action), and ``action_mask_key=None`` if it
+    has no mask (every action available).
 
     Reads ``observation``, ``action_mask``; writes ``action_value``, ``action``, ``cv``,
     ``fallback_used``, ``action_cv``.
