@@ -397,6 +397,17 @@ class _EnsembleMLPTrunk(_TrunkBase):
         return self._head(head(x))
 
 
+def _padded_rows(num_members: int, rows: int, element_size: int = 4) -> int:
+    """The least ``n' ≥ rows`` with ``num_members · n' · element_size`` a multiple of 64 bytes.
+
+    >>> _padded_rows(10, 1), _padded_rows(10, 8), _padded_rows(1, 1), _padded_rows(10, 100)
+    (8, 8, 16, 104)
+    """
+    per_64 = max(1, 64 // element_size)  # elements per 64 bytes
+    q = per_64 // math.gcd(num_members, per_64)
+    return -(-rows // q) * q
+
+
 def _have_forward_hooks(modules: Sequence[nn.Module]) -> bool:
     from torch.nn.modules import module as _module
 
@@ -618,17 +629,26 @@ class EnsembleQNetwork(nn.Module):
         return [f"f.{n}" for n in self.f.weight_names()]
 
     def _grouped(self, observation: Tensor) -> Tensor:
-        """``[*B, O]`` → ``[S K, B/S, O]``: every agent's K members on its own contiguous group of rows."""
+        """``[*B, O]`` → ``[S K, n', O]``: every agent's K members on its own contiguous group of ``n = B/S``
+        rows, zero-padded to ``n' ≥ n`` rows so that every agent's block of every activation is a multiple
+        of 64 bytes (:func:`_padded_rows`): then all agents go through one batched pass, each bit for bit
+        what it gets alone (see ``_TrunkBase._run_agents``). :meth:`_ungrouped` drops the padding."""
         S, K, O = self.population_size, self.num_members, self.obs_dim
         obs_NO = observation.reshape(-1, O)
         N = obs_NO.shape[0]
         if N % S:
             raise ValueError(f"a population of {S} agents needs a batch divisible by {S}, got {N} rows")
-        return obs_NO.view(S, 1, N // S, O).expand(S, K, N // S, O).reshape(S * K, N // S, O)
+        n = N // S
+        n_pad = _padded_rows(K, n, obs_NO.element_size())
+        x = obs_NO.view(S, 1, n, O)
+        if n_pad != n:
+            x = torch.cat([x, x.new_zeros(S, 1, n_pad - n, O)], dim=2)
+        return x.expand(S, K, n_pad, O).reshape(S * K, n_pad, O)
 
     def _ungrouped(self, x_KNA: Tensor, batch_B) -> Tensor:
         S, K = self.population_size, self.num_members
-        x = x_KNA.view(S, K, -1, x_KNA.shape[-1]).transpose(1, 2)
+        n = math.prod(batch_B) // S
+        x = x_KNA.reshape(S, K, -1, x_KNA.shape[-1])[:, :, :n].transpose(1, 2)
         return x.reshape(*batch_B, K, x_KNA.shape[-1])
 
     def prior_values(self, observation: Tensor) -> Tensor:

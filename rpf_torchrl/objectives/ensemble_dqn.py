@@ -474,16 +474,33 @@ def make_ensemble_dqn_loss(
     )
 
 
-def make_optimizer(loss: LossModule, *, lr: float = 5e-4) -> torch.optim.Adam:
+#: a tensor goes to fused Adam when every agent's block of it holds a multiple of this many elements
+FUSED_BLOCK = 64
+
+
+def make_optimizer(loss: LossModule, *, lr: float = 5e-4, population_size: int | None = None) -> torch.optim.Adam:
     """Adam (Table II: η = 5e-4) over ``loss.parameters()`` — trainable weights only, never priors/targets.
 
-    PyTorch's single-tensor Adam (``foreach=False, fused=False``): its elementwise kernels give every
-    coordinate the same result whatever the length of the tensor holding it, so an agent trained inside a
-    population (S·K members in one tensor) gets bit for bit the weights it gets alone. The fused kernel
-    does not (its vectorised body and scalar tail split a tensor by its length); it is faster (0.38 vs
-    0.84 ms per step at K=50 here, about 7% of a K=50 update), a price paid for exact populations.
+    PyTorch's fused CPU kernel (``fused=True``, ~4× the single-tensor one here) on every tensor whose
+    per-agent block (``numel / population_size``; a population stacks S agents along dim 0) is a multiple
+    of :data:`FUSED_BLOCK` elements; the single-tensor kernel (``foreach=False, fused=False``) on the rest
+    (small biases), in a second parameter group. The reason is a population's bit-identity: the fused
+    kernel runs a vectorised body and a scalar tail that round differently, so a coordinate's result
+    depends on where it falls in its tensor. Where every agent's block is a whole number of vectors, an
+    agent's coordinates fall in the same path inside a population as alone (measured here, AVX-512: blocks
+    of 4–7, 28–31, 36–39 or 43–47 elements differed, multiples of 16 never; 64 covers AVX2's 8 too), so
+    an agent trained inside a population still gets bit for bit the weights it gets alone
+    (``tests/test_population.py``). ``population_size``: S (default: the loss's
+    :class:`~rpf_torchrl.modules.EnsembleQNetwork`'s, else 1). The groups differ only in the kernel.
     """
-    return torch.optim.Adam(list(loss.parameters()), lr=lr, foreach=False, fused=False)
+    params = list(loss.parameters())
+    if population_size is None:
+        net = getattr(getattr(getattr(loss, "value_network", None), "module", None), "net", None)
+        population_size = getattr(net, "population_size", 1)
+    fused = [p for p in params if (p.numel() // population_size) % FUSED_BLOCK == 0]
+    single = [p for p in params if (p.numel() // population_size) % FUSED_BLOCK != 0]
+    groups = [{"params": g, "fused": f, "foreach": False} for g, f in ((fused, True), (single, False)) if g]
+    return torch.optim.Adam(groups, lr=lr)
 
 
 def make_loss_and_updater(

@@ -288,24 +288,37 @@ def test_accepts_a_member_aligned_tensordict_module_and_gamma_override():
     assert b.gamma == 0.5
 
 
-def test_make_optimizer_is_single_tensor_adam():
-    net = EnsembleQNetwork(num_members=2)
+def test_make_optimizer_fuses_the_tensors_whose_agent_blocks_are_whole_vectors():
+    net = EnsembleQNetwork(num_members=10, population_size=5)
     optim = make_optimizer(EnsembleDQNLoss(net), lr=1e-3)
-    assert isinstance(optim, torch.optim.Adam)
-    assert optim.param_groups[0]["lr"] == 1e-3
-    assert optim.defaults["fused"] is False and optim.defaults["foreach"] is False
+    assert isinstance(optim, torch.optim.Adam) and all(g["lr"] == 1e-3 for g in optim.param_groups)
+    fused, single = optim.param_groups
+    assert fused["fused"] is True and single["fused"] is False and single["foreach"] is False
+    names = {id(p): n for n, p in net.named_parameters()}
+    # per agent (K=10): the ego layer's weight (480), the 16-wide biases (160) and the head's bias (70)
+    # are not whole multiples of 64 elements
+    assert sorted(names[id(p)] for p in single["params"]) == [
+        "f.ego_layer.bias", "f.ego_layer.weight", "f.head.bias", "f.slot_layers.1.bias"]
+    assert sum(p.numel() for p in fused["params"]) > 0.98 * sum(p.numel() for p in net.parameters())
+    # the population size comes from the loss's network: a single agent groups the same tensors
+    one = make_optimizer(EnsembleDQNLoss(EnsembleQNetwork(num_members=10)))
+    assert [len(g["params"]) for g in one.param_groups] == [len(fused["params"]), len(single["params"])]
 
 
-def test_adam_step_of_an_agent_inside_a_population_is_bitwise_its_step_alone():
-    # S*K members in one tensor: every coordinate must get what it gets in a K-member tensor (the fused
-    # kernel's vectorised body / scalar tail split by length breaks this; see make_optimizer)
-    K, S = 10, 3
+@pytest.mark.parametrize("K", [10, 1])
+def test_adam_step_of_an_agent_inside_a_population_is_bitwise_its_step_alone(K):
+    # S*K members in one tensor: every coordinate must get what it gets in a K-member tensor. The fused
+    # kernel's vectorised body and scalar tail round differently, so make_optimizer fuses only the
+    # tensors whose agent blocks are whole vectors: every shape of the paper's network, RPF and DQN
+    S = 3
     g = torch.Generator().manual_seed(0)
-    shapes = [(1, 7), (64, 7)]  # per member: the head's bias and weight (fused Adam differs on the bias)
+    shapes = [tuple(p.shape[1:]) for p in EnsembleQNetwork(num_members=1).parameters()]
+    assert (1, 7) in shapes and (6, 32) in shapes
     pop = [torch.nn.Parameter(0.1 * torch.randn(S * K, *sh, generator=g)) for sh in shapes]
     one = [torch.nn.Parameter(p.detach()[K : 2 * K].clone()) for p in pop]
-    op = make_optimizer(torch.nn.ParameterList(pop), lr=5e-4)
-    os_ = make_optimizer(torch.nn.ParameterList(one), lr=5e-4)
+    op = make_optimizer(torch.nn.ParameterList(pop), lr=5e-4, population_size=S)
+    os_ = make_optimizer(torch.nn.ParameterList(one), lr=5e-4, population_size=1)
+    assert any(gr["fused"] for gr in op.param_groups)
     for _ in range(300):
         for p, q in zip(pop, one):
             p.grad = 1e-3 * torch.randn(p.shape, generator=g)
