@@ -4,13 +4,14 @@
     python scripts/bench.py update   # K=10 batched update vs a loop of 10 networks vs K=1; sampling
     python scripts/bench.py train    # environment steps per second with updates, RPF vs DQN
     python scripts/bench.py sweep    # a population of 5 seeds vs 5 separate runs; the paper sweep's wall time
+    python scripts/bench.py speed --baseline DIR   # a step part by part beside another checkout; floor; sweep
     python scripts/bench.py all
 """
 
 import importlib
 import sys
 
-SUITES = ("env", "update", "train", "sweep")
+SUITES = ("env", "update", "train", "sweep", "speed")
 
 
 def main(argv=None):
