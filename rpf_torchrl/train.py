@@ -519,7 +519,8 @@ class Trainer:
             for _ in range(self.cfg.training.steps_per_collect):
                 data, self.carrier = self.env.step_and_maybe_reset(self.actor(self.carrier))
                 steps.append(data)
-        return torch.stack(steps, -1)
+        # one step per collection (Algorithm 1): the same TensorDict as stacking it, at half the cost
+        return steps[0].unsqueeze(-1) if len(steps) == 1 else torch.stack(steps, -1)
 
     def _store(self, data: TensorDict) -> None:
         """Store a collector batch ``[S n, T]``: seed ``i``'s rows ``[i n, (i+1) n)`` go to its buffer,
