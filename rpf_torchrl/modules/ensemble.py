@@ -680,16 +680,23 @@ class EnsembleQNetwork(nn.Module):
         K, O = self.total_members, self.obs_dim
         if observation.shape[-1:] != (O,):
             raise ValueError(f"observation must have last dim {O}, got shape {tuple(observation.shape)}")
-        if member_aligned:
-            if observation.dim() < 2 or observation.shape[0] != K:
-                raise ValueError(
-                    f"member_aligned=True expects observation [K={K}, *M, {O}] (row k for member k), "
-                    f"got shape {tuple(observation.shape)}"
-                )
-            batch_M = observation.shape[1:-1]
-            q_KNA = self._q_KNA(observation.reshape(K, -1, O))
-            return q_KNA.reshape(K, *batch_M, self.n_actions)
-        return self._ungrouped(self._q_KNA(self._grouped(observation)), observation.shape[:-1])
+        if member_aligned and (observation.dim() < 2 or observation.shape[0] != K):
+            raise ValueError(
+                f"member_aligned=True expects observation [K={K}, *M, {O}] (row k for member k), "
+                f"got shape {tuple(observation.shape)}"
+            )
+        try:
+            if member_aligned:
+                batch_M = observation.shape[1:-1]
+                q_KNA = self._q_KNA(observation.reshape(K, -1, O))
+                return q_KNA.reshape(K, *batch_M, self.n_actions)
+            return self._ungrouped(self._q_KNA(self._grouped(observation)), observation.shape[:-1])
+        except RuntimeError:
+            weight_dtype = self.f.layers()[0].weight.dtype
+            if observation.dtype != weight_dtype:  # else torch's "Input dtypes must be the same" names nothing
+                raise TypeError(f"observation is {observation.dtype} but the network's weights are {weight_dtype}: "
+                                f"pass observation.to({weight_dtype})") from None
+            raise
 
     def extra_repr(self) -> str:
         pop = f", population_size={self.population_size}" if self.population_size > 1 else ""

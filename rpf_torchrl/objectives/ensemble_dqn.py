@@ -292,10 +292,14 @@ class EnsembleDQNLoss(LossModule):
         """
         _check_member_aligned_batch(tensordict)
         fast = self._fast_weights()
-        if fast is not None:
-            q_sa_KM, target_KM = self._fast_q_and_target(tensordict, *fast)
-        else:
-            q_sa_KM, target_KM = self._generic_q_and_target(tensordict)
+        try:
+            if fast is not None:
+                q_sa_KM, target_KM = self._fast_q_and_target(tensordict, *fast)
+            else:
+                q_sa_KM, target_KM = self._generic_q_and_target(tensordict)
+        except (AttributeError, RuntimeError, IndexError, NotImplementedError, TypeError):
+            self._check_batch(tensordict)  # names the key, dtype or shape at fault, if it is the batch
+            raise
         elementwise = F.huber_loss(q_sa_KM, target_KM, reduction="none", delta=self.delta)
         loss_per_member = elementwise.mean(-1)
         loss = loss_per_member.sum()
@@ -309,6 +313,53 @@ class EnsembleDQNLoss(LossModule):
             q_mean=q_mean,
             target_mean=target_KM.mean(),
         )
+
+    def _check_batch(self, tensordict: TensorDictBase) -> None:
+        """Raise the one-line error naming what is wrong with a member-aligned batch (a missing key, a wrong
+        dtype, shape or action); called only after the loss failed, so it costs nothing otherwise."""
+        K, M = tensordict.batch_size
+        keys = self.tensor_keys
+        need = [keys.action, *self.value_network_in_keys, *[("next", k) for k in self.value_network_in_keys],
+                ("next", keys.reward), ("next", keys.done), ("next", keys.terminated)]
+        if self.use_action_mask:
+            need.append(("next", keys.action_mask))
+        missing = [k for k in need if tensordict.get(k, None) is None]
+        if missing:
+            hint = " (use_action_mask=False for an env without masks)" if ("next", keys.action_mask) in missing else ""
+            raise KeyError(
+                f"EnsembleDQNLoss: the batch has no {missing} (keys: {sorted(map(str, tensordict.keys(True, True)))}); "
+                f"store them in the replay buffer, or remap the keys with loss.set_keys(...){hint}"
+            )
+        dtype = next(iter(self.value_network_params.values(True, True))).dtype
+        for key in self.value_network_in_keys:
+            for k in (key, ("next", key)):
+                obs = tensordict.get(k)
+                if obs.dtype != dtype:
+                    raise TypeError(f"EnsembleDQNLoss: {k!r} is {obs.dtype} but the network's weights are {dtype}: "
+                                    f"store it as {dtype}")
+        action = tensordict.get(keys.action)
+        if action.dtype.is_floating_point or action.dtype == torch.bool or tuple(action.shape) not in ((K, M), (K, M, 1)):
+            raise ValueError(
+                f"EnsembleDQNLoss: {keys.action!r} must be integer action indices [K, M] = {[K, M]}, got {action.dtype} "
+                f"{list(action.shape)} (a one-hot action: store its argmax)"
+            )
+        for key in (keys.reward, keys.done, keys.terminated):
+            value = tensordict.get(("next", key))
+            if tuple(value.shape) != (K, M, 1):
+                raise ValueError(
+                    f"EnsembleDQNLoss: ('next', {key!r}) must have shape [K, M, 1] = {[K, M, 1]}, got {list(value.shape)}"
+                )
+        n_actions = getattr(getattr(getattr(self.value_network, "module", None), "net", None), "n_actions", None)
+        if n_actions is not None and bool(((action < 0) | (action >= n_actions)).any()):
+            raise ValueError(f"EnsembleDQNLoss: {keys.action!r} must be in [0, {n_actions - 1}] (the network's "
+                             f"{n_actions} actions), got values in [{int(action.min())}, {int(action.max())}]")
+        if self.use_action_mask:
+            mask = tensordict.get(("next", keys.action_mask))
+            if mask.dtype != torch.bool or mask.shape[:-1] != (K, M) or (n_actions is not None and mask.shape[-1] < n_actions):
+                raise ValueError(
+                    f"EnsembleDQNLoss: ('next', {keys.action_mask!r}) must be a bool mask [K, M, A] (A = the network's "
+                    f"actions, or wider), got {mask.dtype} {list(mask.shape)}"
+                )
 
     def _gather_action(self, tensordict: TensorDictBase, q_KMA: torch.Tensor) -> torch.Tensor:
         action = tensordict.get(self.tensor_keys.action)
@@ -538,6 +589,9 @@ def update_step(buffer, loss: LossModule, optim: torch.optim.Optimizer, updater:
     """One gradient update of every member (Algorithm 1's inner loop, batched over K): sample a
     member-aligned batch from ``buffer`` (an object with ``sample()``, or a ready batch), compute
     ``loss``, backward, ``optim.step()``, ``updater.step()``. Returns the loss TensorDict."""
+    if not isinstance(buffer, TensorDictBase) and not callable(getattr(buffer, "sample", None)):
+        raise TypeError(f"update_step: buffer must be a replay buffer (with sample()) or a sampled batch, "
+                        f"got {type(buffer).__name__}")
     batch = buffer if isinstance(buffer, TensorDictBase) else buffer.sample()
     optim.zero_grad(set_to_none=True)
     loss_td = loss(batch)
