@@ -25,13 +25,17 @@ load with ``weights_only=True``, the replay memmaps are raw arrays with JSON met
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import hashlib
 import json
 import math
 import os
+import re
 import shutil
+import stat
+import tempfile
 import uuid
 import warnings
 from pathlib import Path
@@ -68,8 +72,157 @@ class ResumeError(ValueError):
     """A checkpoint that this config may not continue (the message names the key)."""
 
 
-class RunFolderBusy(RuntimeError):
+class RunFolderError(RuntimeError):
+    """A run folder this code may not write in: a link where it writes a file, no space left, read-only."""
+
+
+class RunFolderBusy(RunFolderError):
     """Another live process holds the run folder's lock."""
+
+
+class NoSpaceError(RunFolderError):
+    """A write failed because the file system is full (or the process' file-size limit was reached)."""
+
+
+#: errno values that mean "the disk (or quota, or ``ulimit -f``) is full"
+NO_SPACE = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+
+
+def no_space(folder: str | os.PathLike, e: BaseException | None = None) -> NoSpaceError:
+    """The one-line error of a write that found the file system full."""
+    why = f" ({os.strerror(e.errno)})" if isinstance(e, OSError) and e.errno else ""
+    return NoSpaceError(f"no space left in {folder}{why}: free some space (or use another folder) and run "
+                        "the same command again; the files written before are intact")
+
+
+def _is_no_space(e: BaseException) -> bool:
+    # torch.save reports a failed write as a RuntimeError from its zip writer ("unexpected pos ..."), without errno
+    return (isinstance(e, OSError) and e.errno in NO_SPACE) or (
+        isinstance(e, RuntimeError) and ("unexpected pos" in str(e) or "file write failed" in str(e)))
+
+
+def refuse_links(path: str | os.PathLike, *, inside: bool = False) -> None:
+    """Raise :class:`RunFolderError` if ``path`` is a symbolic link (with ``inside``: or holds one at any
+    depth): a folder this code writes in must be the run folder's own, never a link to elsewhere."""
+    path = Path(path)
+    if path.is_symlink():
+        raise RunFolderError(f"{path} is a symbolic link: a run folder's files are written only inside it; "
+                             "remove the link or use another run folder")
+    if inside and path.is_dir():
+        for top, dirs, files in os.walk(path):  # followlinks=False: a link is seen, never entered
+            for name in dirs + files:
+                if os.path.islink(os.path.join(top, name)):
+                    refuse_links(os.path.join(top, name))
+
+
+@contextlib.contextmanager
+def replacing(path: str | os.PathLike, mode: str = "w", **open_kw):
+    """Open a fresh temporary file beside ``path`` and, once the block succeeds, rename it over ``path``.
+
+    The temporary file gets a new random name, created with ``O_CREAT | O_EXCL | O_NOFOLLOW``
+    (:func:`tempfile.mkstemp`), so a file or link already in the folder is never opened, and the rename
+    replaces a link at ``path`` itself, never what it points to. On any failure the temporary file is
+    removed and ``path`` is left as it was; a full disk raises :class:`NoSpaceError` naming the folder.
+    """
+    path = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as e:
+        raise _write_error(path, e) from None
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # the permissions open() would give, not mkstemp's 0600
+        with os.fdopen(fd, mode, **open_kw) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        if _is_no_space(e):
+            raise no_space(path.parent, e) from None
+        raise
+
+
+def _write_error(path: Path, e: OSError) -> BaseException:
+    """The one-line error of a file that cannot be created in its folder (full, read-only, missing)."""
+    if e.errno in NO_SPACE:
+        return no_space(path.parent, e)
+    if e.errno in (errno.EACCES, errno.EROFS, errno.EPERM, errno.ENOENT, errno.ENOTDIR):
+        return RunFolderError(f"cannot write {path.name} in {path.parent} ({os.strerror(e.errno)})")
+    return e
+
+
+def _size(n: float) -> str:
+    """A byte count for a message: ``1.5 GB``."""
+    for unit in ("bytes", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} PB"
+
+
+#: the files that make a folder a (single) run folder
+RUN_FILES = ("checkpoint", "metrics.csv", "agent.pt", "train_log.csv")
+
+
+def _holds_run(folder: Path) -> str | None:
+    return next((name for name in RUN_FILES if os.path.lexists(folder / name)), None)
+
+
+def check_run_layout(run_dir: str | os.PathLike, dirs: Iterable[str | os.PathLike], *, population: bool,
+                     agent: str) -> None:
+    """Refuse (:class:`ResumeError`, as a changed key on resume) to train in ``run_dir`` when it holds runs
+    of another layout: a single run's files in a population's folder, a population's seed folders
+    (``<agent>_seed<s>``) under a single run, or another agent's seed folders under a population. A
+    population of some of the same agent's seeds is allowed (a population regrouped at a checkpoint)."""
+    run_dir, dirs = Path(run_dir), {Path(d) for d in dirs}
+    if not run_dir.is_dir():
+        return
+    seed_runs = sorted(p.name for p in run_dir.iterdir() if re.fullmatch(r"[A-Za-z0-9]+_seed\d+", p.name)
+                       and p.is_dir() and not p.is_symlink() and _holds_run(p) and p not in dirs)
+    how = "use another run folder or training.resume=false"
+    if population:
+        own = _holds_run(run_dir)
+        if own:
+            raise ResumeError(f"{run_dir} holds a single run (its {own}): a population (training.seeds) would train "
+                              f"its seeds in folders beside it; train it as a single run (seed=...), or {how}")
+        other = [n for n in seed_runs if n.split("_seed")[0] != agent]
+        if other:
+            raise ResumeError(f"{run_dir} holds the runs {', '.join(other)} of another agent: agent.name={agent!r} "
+                              f"would train beside them; {how}")
+    elif seed_runs:
+        raise ResumeError(f"{run_dir} holds a population's runs ({', '.join(seed_runs)}): a single run would train "
+                          f"in its root; resume it with the training.seeds it was trained with, or {how}")
+
+
+def write_replacing(path: str | os.PathLike, data: str | bytes) -> None:
+    """Write ``data`` to ``path`` through :func:`replacing` (never through a link, never half-written)."""
+    with replacing(path, "wb" if isinstance(data, bytes) else "w") as f:
+        f.write(data)
+
+
+def is_temporary(name: str, of: Iterable[str] | None = None) -> bool:
+    """Whether ``name`` is a temporary file: any ``*.tmp`` (earlier versions wrote ``<file>.tmp``), or with
+    ``of``, one of :func:`replacing`'s (``.<file>.<random>.tmp``) for one of these files."""
+    if of is None:
+        return name.endswith(".tmp")
+    return name.endswith(".tmp") and any(name.startswith(f".{target}.") for target in of)
+
+
+def remove_temporaries(folder: str | os.PathLike, of: Iterable[str] | None = None) -> None:
+    """Remove the temporary files of :func:`replacing` (``of``: of these file names) that killed writers
+    left in ``folder`` (not recursive; a link is removed, never followed)."""
+    folder = Path(folder)
+    of = None if of is None else list(of)
+    if folder.is_dir() and not folder.is_symlink():
+        for p in folder.iterdir():
+            if is_temporary(p.name, of) and (p.is_symlink() or p.is_file()):
+                p.unlink(missing_ok=True)
 
 
 
@@ -143,16 +296,18 @@ def load_state(folder: str | os.PathLike) -> dict[str, Any]:
         doc = json.loads((folder / "state.json").read_text())
         if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise ValueError(f"unknown format {doc.get('format') if isinstance(doc, dict) else doc!r}")
-    except (OSError, ValueError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{folder / 'state.json'} is not a checkpoint state: {e}") from None
+    except (OSError, ValueError, UnicodeDecodeError, RecursionError) as e:
+        raise CheckpointError(f"{folder / 'state.json'} is not a checkpoint state: "
+                              f"{'nested too deeply' if isinstance(e, RecursionError) else e}") from None
     try:
         tensors = torch.load(folder / "tensors.pt", map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any failure to read is a corrupt file
         raise CheckpointError(f"{folder / 'tensors.pt'} is not a tensor file: {type(e).__name__}: {e}") from None
     try:
         return _decode(doc["state"], tensors)
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{folder / 'state.json'} does not match {folder / 'tensors.pt'}: {e}") from None
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, RecursionError) as e:
+        why = "nested too deeply" if isinstance(e, RecursionError) else f"{type(e).__name__}: {e}"
+        raise CheckpointError(f"{folder / 'state.json'} does not match {folder / 'tensors.pt'}: {why}") from None
 
 
 # ---------------------------------------------------------------------------------------- manifests
@@ -215,12 +370,7 @@ def _remove(path: Path) -> None:
 
 
 def _replace_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_replacing(path, text)  # a fresh ".LATEST.<random>.tmp", renamed over the pointer
 
 
 class CheckpointStore:
@@ -267,14 +417,34 @@ class CheckpointStore:
         """Whether ``root`` holds a checkpoint of the old, pickled layout (``checkpoint/state.pt``)."""
         return (self.root / "state.pt").exists()
 
-    def save(self, step: int, write: Callable[[Path], Any]) -> Path:
-        """Build version ``step`` with ``write(folder)``, seal it, publish it, then remove old versions."""
-        self.root.mkdir(parents=True, exist_ok=True)
+    def save(self, step: int, write: Callable[[Path], Any], *, need_bytes: int = 0) -> Path:
+        """Build version ``step`` with ``write(folder)``, seal it, publish it, then remove old versions.
+
+        With ``need_bytes`` (about what ``write`` writes), a file system with less free space is refused
+        before anything is written (:class:`NoSpaceError`: a memory-mapped write to a full tmpfs would
+        kill the process with SIGBUS); a write that finds it full all the same removes its half-built
+        version and raises :class:`NoSpaceError` too. The published versions are untouched either way."""
+        refuse_links(self.root)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise _write_error(self.root / POINTER, e) from None
+        free = shutil.disk_usage(self.root).free
+        if need_bytes and free < need_bytes:
+            raise NoSpaceError(f"no space left in {self.root}: the checkpoint at step {step} needs about "
+                               f"{_size(need_bytes)} and {_size(free)} are free; free some space (or use "
+                               "another folder) and run the same command again; the files written before are intact")
         final = self.root / self.name(step)
         tmp = self.root / f".tmp-{final.name}-{uuid.uuid4().hex[:8]}"
-        tmp.mkdir()
-        write(tmp)
-        write_manifest(tmp)
+        tmp.mkdir()  # a fresh name, created here: nothing in it was placed by anyone else
+        try:
+            write(tmp)
+            write_manifest(tmp)
+        except BaseException as e:
+            _remove(tmp)
+            if _is_no_space(e):
+                raise no_space(self.root, e) from None
+            raise
         if final.exists():  # a version of this step from an abandoned attempt: move it out of the way
             os.replace(final, self.root / f".trash-{final.name}-{uuid.uuid4().hex[:8]}")
         os.replace(tmp, final)
@@ -349,7 +519,27 @@ class RunLock:
         self._file = None
 
     def acquire(self) -> "RunLock":
-        f = open(self.path, "a+")
+        # never through a link (O_NOFOLLOW) and never a file with other names (a hard link): the lock file
+        # is truncated and rewritten below, which must not reach a file outside the run folder
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
+        except OSError as e:
+            if e.errno == errno.ELOOP or self.path.is_symlink():
+                raise RunFolderError(f"the lock file {self.path} is a symbolic link: it is never opened; "
+                                     "remove it or use another run folder") from None
+            if e.errno in NO_SPACE:
+                raise no_space(self.path.parent, e) from None
+            if e.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
+                raise RunFolderError(f"cannot write in {self.path.parent} ({os.strerror(e.errno)}): "
+                                     "use a writable run folder") from None
+            raise
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+            os.close(fd)
+            raise RunFolderError(f"the lock file {self.path} is not a plain file of its own ("
+                                 f"{'a hard link' if stat.S_ISREG(st.st_mode) else 'not a regular file'}): "
+                                 "it is never written; remove it or use another run folder")
+        f = os.fdopen(fd, "a+")
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
@@ -361,10 +551,16 @@ class RunLock:
             f.close()
             raise RunFolderBusy(f"the run folder {self.path.parent} is in use by {holder} (lock {self.path}); "
                                "wait for it to finish or use another folder") from None
-        f.seek(0)
-        f.truncate()
-        f.write(f"process {os.getpid()} on {os.uname().nodename}\n")
-        f.flush()
+        try:
+            f.seek(0)
+            f.truncate()
+            f.write(f"process {os.getpid()} on {os.uname().nodename}\n")
+            f.flush()
+        except OSError as e:
+            f.close()
+            if e.errno in NO_SPACE:
+                raise no_space(self.path.parent, e) from None
+            raise
         self._file = f
         return self
 
@@ -426,6 +622,12 @@ def restore_csv_scalars(log_dir: str | os.PathLike, scalars: dict[str, Iterable]
     """Make TorchRL's ``CSVLogger`` files under ``log_dir/scalars`` hold exactly ``scalars``
     (``{name: [(step, value), ...]}``, its checkpointed rows), in the format it writes; files of metrics
     not in ``scalars`` are removed. Call before the logger is created (it appends)."""
+    # the logger opens its files through any link (appending): no folder or file under logs/ may be a link;
+    # temporary files (of a rewrite that was killed, or placed there) are removed, never opened
+    refuse_links(log_dir)
+    for top, _, _ in os.walk(log_dir):
+        remove_temporaries(top)
+    refuse_links(log_dir, inside=True)
     root = Path(log_dir) / "scalars"
     if root.is_dir():
         for path in root.rglob("*.csv"):
@@ -435,9 +637,7 @@ def restore_csv_scalars(log_dir: str | os.PathLike, scalars: dict[str, Iterable]
     for name, rows in scalars.items():
         path = root / f"{name}.csv"
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(f"{step},{float(value)}\n" for step, value in rows))
-        os.replace(tmp, path)
+        write_replacing(path, "".join(f"{step},{float(value)}\n" for step, value in rows))
 
 
 __all__ = [

@@ -18,7 +18,9 @@ ValueError: agent.p_add=0.0 is outside (0, 1]
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import os
 from dataclasses import asdict, dataclass, field
 from typing import Any, List, Optional
 
@@ -126,7 +128,8 @@ class TrainingConfig:
         _check(self.steps_per_collect >= 1, "training.steps_per_collect", self.steps_per_collect, "[1, inf)")
         _check(self.learning_starts >= 0, "training.learning_starts", self.learning_starts, "[0, inf)")
         _check(self.replay_capacity >= 1, "training.replay_capacity", self.replay_capacity, "[1, inf)")
-        _check(self.updates_per_step > 0, "training.updates_per_step", self.updates_per_step, "(0, inf)")
+        _check(0 < self.updates_per_step <= MAX_UPDATES_PER_STEP, "training.updates_per_step",
+               self.updates_per_step, f"(0, {MAX_UPDATES_PER_STEP}]")
         _check(self.checkpoint_interval >= 1, "training.checkpoint_interval", self.checkpoint_interval, "[1, inf)")
         _check(self.num_threads >= 1, "training.num_threads", self.num_threads, "[1, inf)")
         batch = self.num_envs * self.steps_per_collect
@@ -187,6 +190,10 @@ class LoggerConfig:
 
     def __post_init__(self) -> None:
         _check(self.backend in LOGGERS, "logger.backend", self.backend, f"{LOGGERS}")
+        if self.backend == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+            # refused here (to_config), before the run folder is built
+            raise ValueError("logger.backend='tensorboard' (logger=tensorboard) needs the tensorboard package: "
+                             "pip install -e '.[tensorboard]', or use logger=csv")
         _check(self.log_interval >= 1, "logger.log_interval", self.log_interval, "[1, inf)")
 
 
@@ -204,6 +211,7 @@ class Config:
 
     def __post_init__(self) -> None:
         _check(0 <= self.seed < 2**31, "seed", self.seed, "[0, 2**31)")
+        check_memory(self)  # sizes that could not be allocated are refused here, before anything is built
         for seed in self.seeds:
             if seed == self.evaluation.seed:
                 raise ValueError(f"seed={seed} equals evaluation.seed: the test set must be disjoint from training")
@@ -234,6 +242,78 @@ class Config:
     @property
     def is_population(self) -> bool:
         return self.training.seeds is not None
+
+
+def _bytes_text(n: float) -> str:
+    for unit in ("bytes", "kB", "MB", "GB", "TB", "PB", "EB"):
+        if n < 1000 or unit == "EB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} EB"
+
+
+def memory_estimate(cfg: "Config") -> dict[str, float]:
+    """About how many bytes of memory a run of ``cfg`` needs, by the key that sizes each part: the replay
+    memories (``training.replay_capacity``, x2 while a checkpoint copies them), the networks with their
+    targets, frozen priors, gradients and Adam's moments (``agent.num_members``, ``agent.network.*``), one
+    update's batch (``agent.batch_size``), the training environments (``training.num_envs``,
+    ``training.steps_per_collect``) and the test set (``evaluation.num_episodes``, played all at once)."""
+    a, t, e = cfg.agent, cfg.training, cfg.evaluation
+    S, K, A, obs = len(cfg.seeds), a.num_members, 6, 27
+    n = a.network
+    slots, slot_in, ego_in = 4, 6, 3
+    widths = [slot_in, *n.slot_hidden]
+    per_member = (sum(i * o + o for i, o in zip(widths, widths[1:])) + ego_in * n.ego_hidden + n.ego_hidden
+                  + (slots * widths[-1] + n.ego_hidden) * n.joint_hidden + n.joint_hidden
+                  + n.joint_hidden * (A + 1) + A + 1)
+    copies = 6 if a.prior_scale > 0 else 5  # weights, target, grad, Adam's 2 moments (+ the frozen prior)
+    # per transition: observation and next observation, masks, action, reward, flags, slot index, member
+    # mask bits, and (with a prior) the prior's [K, A] at s and s'
+    transition = 2 * obs * 4 + 2 * A + 8 + 4 + 4 + 8 + max(8, K) + (2 * K * A * 4 if a.prior_scale > 0 else 0)
+    activations = (2 * slots * sum(n.slot_hidden) + 2 * n.ego_hidden + 2 * n.joint_hidden + 4 * (A + 1)) * 4
+    decisions = math.ceil(cfg.env.max_time * 4) + 8  # 4 decisions per second (evaluation.max_decisions)
+    return {
+        "training.replay_capacity": 2.0 * S * t.replay_capacity * transition,
+        "agent.num_members": 4.0 * S * K * per_member * copies,
+        "agent.batch_size": 3.0 * S * K * a.batch_size * (transition + activations + 2 * obs * 4),
+        "training.num_envs": 1.0 * S * t.num_envs * (t.steps_per_collect + 2) * (transition + 2048),
+        "evaluation.num_episodes": 1.0 * e.num_episodes * (4096 + decisions * 64 + 4 * K * A * 4 + activations * K),
+    }
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+#: the largest ``training.updates_per_step``: at 1 (the paper) a step is one update; above this bound a run
+#: would do little but update (1e9 made the first collection hang for days without a word)
+MAX_UPDATES_PER_STEP = 100
+
+
+def check_memory(cfg: "Config", *, available: int | None = None) -> None:
+    """Refuse a config whose :func:`memory_estimate` exceeds this machine's memory (``available``: its
+    physical memory), naming the key of the largest part, the estimate and what there is."""
+    available = _physical_memory() if available is None else available
+    parts = memory_estimate(cfg)
+    total = sum(parts.values())
+    if available and total > available:
+        key, biggest = max(parts.items(), key=lambda kv: kv[1])
+        a, t, net = cfg.agent, cfg.training, cfg.agent.network
+        members = f"agent.num_members={a.num_members}"
+        what = {  # the keys that size the part, as set
+            "training.replay_capacity": f"training.replay_capacity={t.replay_capacity} (with {members})",
+            "agent.num_members": f"{members} (with agent.network.joint_hidden={net.joint_hidden}, ego_hidden="
+                                 f"{net.ego_hidden}, slot_hidden={list(net.slot_hidden)})",
+            "agent.batch_size": f"agent.batch_size={a.batch_size} (with {members})",
+            "training.num_envs": f"training.num_envs={t.num_envs} (with training.steps_per_collect={t.steps_per_collect})",
+            "evaluation.num_episodes": f"evaluation.num_episodes={cfg.evaluation.num_episodes} (with {members})",
+        }[key]
+        seeds = f", x {len(cfg.seeds)} seeds," if len(cfg.seeds) > 1 else ""
+        raise ValueError(f"{what}{seeds} needs about {_bytes_text(biggest)} of memory (the run about "
+                         f"{_bytes_text(total)}), more than this machine's {_bytes_text(available)}: lower it")
 
 
 def run_name(agent: str, seed: int, seeds: Any = None) -> str:

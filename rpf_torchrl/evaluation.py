@@ -310,6 +310,7 @@ class TestSet:
             net.train(was_training)
         if bool(alive.any()):
             raise RuntimeError(f"{int(alive.sum())} test episodes did not end within {self.max_decisions} decisions")
+        check_finite_decisions(torch.stack(cvs), torch.stack(actions), ood_speed=ood_speed)
         fallback_TN = torch.stack(fallbacks).numpy()
         return Episodes(
             returns=returns.numpy(),
@@ -331,6 +332,21 @@ class TestSet:
                  ood_speed: float | None = None) -> dict[str, float]:
         """:meth:`run` then :meth:`Episodes.metrics`."""
         return self.run(net, cv_safe=cv_safe, ood_speed=ood_speed).metrics(self.eval_cfg.cv_percentiles)
+
+
+def check_finite_decisions(cv_TN: torch.Tensor, action_TN: torch.Tensor, *, ood_speed: float | None = None) -> None:
+    """Refuse a test set whose live decisions (``action >= 0``) have a non-finite c_v: c_v's denominator is
+    guarded, so only a NaN or infinite Q-value (a NaN observation, or NaN weights) makes one, and the metrics
+    (which skip the NaN c_v of ended episodes) would silently drop those decisions. Raises
+    ``FloatingPointError`` counting them and naming the first."""
+    bad = (action_TN >= 0) & ~torch.isfinite(cv_TN)
+    if bool(bad.any()):
+        t, e = (int(i) for i in bad.nonzero()[0])
+        where = "" if ood_speed is None else f" (out of distribution, {ood_speed:g} m/s)"
+        raise FloatingPointError(
+            f"{int(bad.any(0).sum())} of {bad.shape[1]} test episodes{where} reached decisions with non-finite "
+            f"Q-values ({int(bad.sum())} decisions, the first: episode {e}, decision {t}): their observations or "
+            "the networks hold NaN or infinite values; no metrics are computed from them")
 
 
 def suggest_cv_safe(cv_values: np.ndarray, *, margin: float = 4 / 3, percentile: float = 99.0) -> float:
@@ -416,6 +432,11 @@ def load_agent(path: str | os.PathLike) -> tuple[EnsembleQNetwork, Config]:
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else ""
         raise AgentFileError(f"{path} does not hold a loadable agent ({type(e).__name__}: {first[:160]})") from None
+    for name, value in net.state_dict().items():  # NaN weights give NaN Q-values and c_v: name them here
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            bad = int((~torch.isfinite(value)).sum())
+            raise AgentFileError(f"{path} holds non-finite weights ({bad} of {value.numel()} values of {name} are "
+                                 f"NaN or infinite, step {blob.get('step')}): the networks cannot be evaluated")
     net.eval()
     return net, cfg
 
@@ -545,14 +566,12 @@ def write_results(result: dict[str, Any], out_dir: str | os.PathLike, stem: str 
 
 
 def _write_replacing(path: Path, write, **open_kw) -> None:
-    """Write ``path`` through ``write(file)`` into a temporary file beside it, then rename it over ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(tmp, "w", **open_kw) as f:
-            write(f)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    """Write ``path`` through ``write(file)`` into a fresh temporary file beside it (a new random name,
+    created exclusively: a link already in the folder is never followed), then rename it over ``path``."""
+    from rpf_torchrl.checkpoint import replacing
+
+    with replacing(path, "w", **open_kw) as f:
+        write(f)
 
 
 __all__ = ["AgentFileError", "Episodes", "decision_hz", "max_decisions", "TestSet", "evaluate_agent", "load_agent",

@@ -221,9 +221,13 @@ def _new_figure(nrows: int = 1, figsize: tuple[float, float] = (7.0, 4.2)):
 
 
 def _save(fig: Figure, out: str | os.PathLike) -> Path:
+    from rpf_torchrl.checkpoint import replacing
+
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=DPI)
+    # drawn into a fresh temporary file and renamed into place: a link at ``out`` is replaced, never followed
+    with replacing(out, "wb") as f:
+        fig.savefig(f, dpi=DPI, format=out.suffix[1:] or "png")
     return out
 
 

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from rpf_torchrl.checkpoint import refuse_links, replacing, write_replacing
 from rpf_torchrl.evaluation import evaluate_agent, load_agent, read_agent_file, write_results
 
 #: summary variant -> (agent, policy in evaluation.json)
@@ -73,7 +74,8 @@ def find_runs(folder: str | Path, *, min_step: int | None = None) -> dict[str, d
         runs.setdefault(agent, {})[int(seed)] = agent_pt.parent
     if not runs:
         at = "" if min_step is None else f" at step >= {min_step}"
-        raise ValueError(f"no runs (<agent>_seed<seed>/agent.pt){at} under {folder}")
+        what = "no such folder" if not Path(folder).is_dir() else f"no runs (<agent>_seed<seed>/agent.pt){at}"
+        raise ValueError(f"{what} under {folder}: run the 'train' stage first (or pass the sweep's --sweep-dir)")
     return runs
 
 
@@ -200,23 +202,39 @@ def _finite_or_null(obj: Any) -> Any:
     return obj
 
 
+def _read_evaluation(path: Path, agent: str) -> dict[str, Any]:
+    """A run's ``evaluation.json``, checked for what :func:`summarize` reads; a missing, broken or partial
+    file raises one line naming it and the stage that writes it."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: run the 'evaluate' stage first")
+    again = "run the 'evaluate' stage again with --force"
+    try:
+        e = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError) as err:
+        raise ValueError(f"{path} is unreadable ({type(err).__name__}): {again}") from None
+    need = ["step", "in_distribution", "ood"] + (["auc", "suggested_cv_safe"] if agent == "rpf" else [])
+    lacking = [k for k in need if not isinstance(e, dict) or k not in e]
+    if lacking or not isinstance(e["step"], int) or not isinstance(e["in_distribution"], dict) \
+            or "greedy" not in e["in_distribution"]:
+        raise ValueError(f"{path} is not a complete evaluation (no {(lacking or ['in_distribution.greedy'])[0]}): "
+                         f"{again}")
+    return e
+
+
 def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None = None) -> dict[str, Any]:
     """Write ``summary.json``, ``per_seed.csv``, the figures and the two shipped agents to ``out_dir``
     (with ``min_step``: from the runs at that step or later only)."""
     from rpf_torchrl.plotting import plot_all
 
     folder, out_dir = Path(folder), Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     runs = find_runs(folder, min_step=min_step)
     evals: dict[str, dict[int, dict]] = {}
     steps = []
     for agent, seeds in runs.items():
         for seed, run in seeds.items():
-            path = run / "evaluation.json"
-            if not path.exists():
-                raise FileNotFoundError(f"{path} is missing: run the 'evaluate' stage first")
-            evals.setdefault(agent, {})[seed] = json.loads(path.read_text())
+            evals.setdefault(agent, {})[seed] = _read_evaluation(run / "evaluation.json", agent)
             steps.append(evals[agent][seed]["step"])
+    out_dir.mkdir(parents=True, exist_ok=True)  # only once every input is there
     summary: dict[str, Any] = {
         "scale": {
             "steps": int(min(steps)),
@@ -308,18 +326,20 @@ def summarize(folder: str | Path, out_dir: str | Path, *, min_step: int | None =
             for agent, cs in calibration.items() if cs
         }
     # strict JSON (no NaN/Infinity), so that any JSON reader takes it: undefined values are null
-    (out_dir / "summary.json").write_text(json.dumps(_finite_or_null(summary), indent=2, allow_nan=False))
-    with open(out_dir / "per_seed.csv", "w", newline="") as f:
+    # every file is written beside itself and renamed into place (a link at its name is replaced, never followed)
+    write_replacing(out_dir / "summary.json", json.dumps(_finite_or_null(summary), indent=2, allow_nan=False))
+    with replacing(out_dir / "per_seed.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(per_seed_rows[0]))
         w.writeheader()
         w.writerows(per_seed_rows)
     for agent, seeds in runs.items():  # per-seed training curves
         for seed, run in seeds.items():
-            shutil.copy(run / "metrics.csv", out_dir / f"metrics_{agent}_seed{seed}.csv")
+            write_replacing(out_dir / f"metrics_{agent}_seed{seed}.csv", (run / "metrics.csv").read_bytes())
     agents_dir = out_dir / "agents"
+    refuse_links(agents_dir)
     agents_dir.mkdir(exist_ok=True)
     for agent, seeds in runs.items():  # the networks of seed 0 (or the lowest seed), small
-        shutil.copy(seeds[min(seeds)] / "agent.pt", agents_dir / f"{agent}.pt")
+        write_replacing(agents_dir / f"{agent}.pt", (seeds[min(seeds)] / "agent.pt").read_bytes())
     plot_all(folder, out_dir / "figures", min_step=min_step)
     return summary
 

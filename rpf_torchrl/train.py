@@ -56,9 +56,14 @@ from rpf_torchrl.checkpoint import (
     CheckpointError,
     CheckpointStore,
     ResumeError,
+    RunFolderError,
     RunLock,
     check_resume_config,
+    check_run_layout,
     load_state,
+    refuse_links,
+    remove_temporaries,
+    replacing,
     restore_csv_scalars,
     save_state,
 )
@@ -181,15 +186,15 @@ def seed_dirs(cfg: Config, run_dir: Path) -> list[Path]:
 
 
 def _write_csv_atomic(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    """Rewrite ``path`` whole, through a fresh temporary file (never through a link; see
+    :func:`~rpf_torchrl.checkpoint.replacing`)."""
     fields: list[str] = []
     for row in rows:
         fields += [k for k in row if k not in fields]
-    with open(tmp, "w", newline="") as f:
+    with replacing(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)
-    os.replace(tmp, path)
 
 
 def single_run_config(cfg: Config, seed: int) -> Config:
@@ -198,11 +203,33 @@ def single_run_config(cfg: Config, seed: int) -> Config:
     return dataclasses.replace(cfg, seed=seed, training=dataclasses.replace(cfg.training, seeds=None))
 
 
-def check_finite_loss(loss: torch.Tensor, *, step: int, update: int) -> None:
-    """Stop training on a NaN or infinite loss, naming the step (a diverged run must not exit 0)."""
+def nonfinite_entries(data: TensorDict) -> list[str]:
+    """``"<key> (n of m values)"`` for every floating-point entry of ``data`` holding NaN or infinite values."""
+    found = []
+    for key, value in data.items(include_nested=True, leaves_only=True):
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            bad = int((~torch.isfinite(value)).sum())
+            if bad:
+                found.append(f"{'/'.join(key) if isinstance(key, tuple) else key} ({bad} of {value.numel()} values)")
+    return found
+
+
+def check_finite_loss(loss: torch.Tensor, *, step: int, update: int, batch: TensorDict | None = None) -> None:
+    """Stop training on a NaN or infinite loss, naming the step (a diverged run must not exit 0) and, given
+    the sampled ``batch``, where the NaN came from: an observation, a reward or a stored prior value of the
+    replay memory (the environment produced it), or none of them (the networks diverged)."""
     if not bool(torch.isfinite(loss).all()):
-        raise FloatingPointError(f"non-finite loss {float(loss)} at step {step} (update {update}): training "
-                                 "diverged; lower agent.lr or check the config")
+        where = f"non-finite loss {float(loss)} at step {step} (update {update})"
+        bad = nonfinite_entries(batch) if batch is not None else []
+        if bad:
+            raise FloatingPointError(f"{where}: the sampled transitions hold non-finite values in {', '.join(bad)}; "
+                                     "they came from the environment (its observations or rewards), not from "
+                                     "training: check the environment and its config (env.*)")
+        if batch is not None:
+            raise FloatingPointError(f"{where}, with every sampled observation and reward finite: training "
+                                     "diverged; lower agent.lr or check the config")
+        raise FloatingPointError(f"{where}: either a NaN or infinite observation or reward entered the replay "
+                                 "memory (check the environment), or training diverged (lower agent.lr)")
 
 
 def check_finite_network(net: torch.nn.Module, *, step: int) -> None:
@@ -210,7 +237,8 @@ def check_finite_network(net: torch.nn.Module, *, step: int) -> None:
     for name, p in net.named_parameters():
         if not bool(torch.isfinite(p).all()):
             raise FloatingPointError(f"non-finite weights ({name}) at step {step}: the Q-values are not finite; "
-                                     "training diverged, lower agent.lr or check the config")
+                                     "training diverged (lower agent.lr), or a NaN or infinite observation or "
+                                     "reward reached an update (check the environment)")
 
 
 def flush_denormal_enabled() -> bool:
@@ -230,10 +258,10 @@ def flush_denormal_enabled() -> bool:
 
 
 def save_agent(path: Path, net: EnsembleQNetwork, cfg: Config, step: int) -> None:
-    """Write the networks only (and the config that built them), atomically."""
-    tmp = path.with_suffix(".tmp")
-    torch.save({"net": net.state_dict(), "config": asdict(cfg), "step": step}, tmp)
-    os.replace(tmp, path)
+    """Write the networks only (and the config that built them), atomically, through a fresh temporary
+    file (never through a link; see :func:`~rpf_torchrl.checkpoint.replacing`)."""
+    with replacing(path, "wb") as f:
+        torch.save({"net": net.state_dict(), "config": asdict(cfg), "step": step}, f)
 
 
 def _cat(states: list[dict]) -> dict:
@@ -292,8 +320,22 @@ class Trainer:
         self.locks: list[RunLock] = []
         try:
             for d in dict.fromkeys([self.run_dir, *self.dirs]):
-                d.mkdir(parents=True, exist_ok=True)
+                if d != self.run_dir:
+                    refuse_links(d)  # a seed's folder inside the population's: its own, not a link elsewhere
+                try:
+                    d.mkdir(parents=True, exist_ok=True)
+                except OSError as e:
+                    raise RunFolderError(f"cannot create the run folder {d} ({os.strerror(e.errno or 0)}): "
+                                         "use a writable folder (hydra.run.dir=...)") from None
                 self.locks.append(RunLock(d).acquire())
+                if d == self.run_dir and cfg.training.resume:
+                    # a folder of another layout (another agent's seeds, a single run in a population's
+                    # folder or the reverse) is refused before anything is written in it
+                    check_run_layout(self.run_dir, self.dirs, population=cfg.is_population, agent=cfg.agent.name)
+            for d in self.dirs:
+                refuse_links(d / "checkpoint")
+                refuse_links(d / "logs")  # and every link inside it: _make_logger
+                remove_temporaries(d, of=("metrics.csv", "train_log.csv", "agent.pt"))  # left by a kill
         except BaseException:
             self._release_locks()
             raise
@@ -412,29 +454,65 @@ class Trainer:
     def save_checkpoint(self) -> None:
         """Write a new checkpoint version of every seed (tensors + JSON, sealed with checksums) and publish
         each atomically; see :class:`~rpf_torchrl.checkpoint.CheckpointStore`."""
+        def nbytes(tree: Any) -> int:
+            if isinstance(tree, torch.Tensor):
+                return tree.numel() * tree.element_size()
+            if isinstance(tree, TensorDict):
+                return nbytes(tree.to_dict())
+            if isinstance(tree, dict):
+                return sum(nbytes(v) for v in tree.values())
+            return sum(nbytes(v) for v in tree) if isinstance(tree, (list, tuple)) else 64
+
         for i, store in enumerate(self.checkpoints):
-            def write(folder: Path, i: int = i) -> None:
-                save_state(self._seed_state(i), folder)
+            state = self._seed_state(i)
+
+            def write(folder: Path, state: dict = state, i: int = i) -> None:
+                save_state(state, folder)
                 self.replay.dumps(i, folder / "replay")
 
-            store.save(self.steps, write)
+            # what this version writes (the state, the filled part of the memory), with room for the metadata
+            need = nbytes(state) + self.replay.dump_bytes(i) + (1 << 20)
+            store.save(self.steps, write, need_bytes=need)
 
     def load_checkpoint(self) -> bool:
         """Restore every seed from the newest valid checkpoint in its folder (falling back, with a warning,
         past a corrupt one); False if no seed has one. Every seed must have one, of the same step, written
         with the same config (all but ``RESUMABLE_KEYS``)."""
+        def first_line(e: BaseException) -> str:
+            text = str(e).strip()
+            return text.splitlines()[0][:200] if text else ""
+
+        def step_of(state: Any, ckpt: Path) -> int:
+            steps = state.get("counters", {}).get("steps") if isinstance(state, dict) else None
+            if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
+                raise CheckpointError(f"{ckpt / 'state.json'} holds no step count (counters.steps={steps!r})")
+            return steps
+
         found = [store.load(load_state) for store in self.checkpoints]
         if not any(found):
             return False
         missing = [str(d) for d, f in zip(self.dirs, found) if f is None]
         if missing:
+            have = [(d, f[1]) for d, f in zip(self.dirs, found) if f is not None]
+            if all(len(self.checkpoints[self.dirs.index(d)].versions()) == 1 for d, _ in have):
+                # killed during the population's first round of saves (the seeds are saved one after the
+                # other): the seeds saved so far hold one version each, the others none. The step all seeds
+                # have is 0: every seed starts again from it (the same numbers), and the log says so
+                log.warning("the population was stopped while writing its first checkpoints: %s hold one (%s), "
+                            "%s none; every seed starts again from step 0 (the step they all have)",
+                            ", ".join(str(d) for d, _ in have), ", ".join(c.name for _, c in have), ", ".join(missing))
+                for store in self.checkpoints:
+                    store.clear()
+                return False
             raise ResumeError(f"no checkpoint in {', '.join(missing)} while the population's other seeds have one; "
                               "use another run folder or training.resume=false")
-        steps = [state["counters"]["steps"] for state, _ in found]
+        steps = [step_of(state, ckpt) for state, ckpt in found]
         if len(set(steps)) > 1:
             # killed between two seeds' saves (they are written one after the other): every store keeps its
             # previous version, so all seeds resume at the step they all have
             common = min(steps)
+            log.warning("the population's newest checkpoints are at steps %s (a save was interrupted); resuming "
+                        "every seed from step %d", steps, common)
             warnings.warn(f"the population's newest checkpoints are at steps {steps} (a save was interrupted); "
                           f"resuming every seed from step {common}", RuntimeWarning, stacklevel=2)
             found = [store.load(load_state, max_step=common) for store in self.checkpoints]
@@ -443,8 +521,10 @@ class Trainer:
                                   f"one at step {common}: use another run folder or training.resume=false")
         states = [state for state, _ in found]
         for i, (state, ckpt) in enumerate(found):
+            if not isinstance(state.get("config"), dict):
+                raise CheckpointError(f"{ckpt / 'state.json'} holds no config")
             check_resume_config(state["config"], asdict(single_run_config(self.cfg, self.seeds[i])), source=ckpt)
-            steps = state["counters"]["steps"]
+            steps = step_of(state, ckpt)
             if self.cfg.training.total_steps < steps:
                 raise ResumeError(f"training.total_steps={self.cfg.training.total_steps} is below the step of the "
                                   f"checkpoint in {ckpt} ({steps}): raise it, or use training.resume=false")
@@ -452,12 +532,49 @@ class Trainer:
         if len(steps) != 1:
             raise ResumeError(f"the population's checkpoints are at different steps {sorted(steps)}: "
                               f"{', '.join(str(c) for _, c in found)}")
-        self._load_seed_states(states)
+        def check_like(saved: Any, ref: Any, where: str, ckpt: Path) -> None:
+            # every tensor this run has must come back with its shape and dtype (a resealed, tampered file
+            # would otherwise load, or fail deep inside torch, or only at the first update)
+            if isinstance(ref, TensorDict):
+                ref, saved = ref.to_dict(), saved.to_dict() if isinstance(saved, TensorDict) else saved
+            if isinstance(ref, torch.Tensor):
+                if not (isinstance(saved, torch.Tensor) and saved.shape == ref.shape and saved.dtype == ref.dtype):
+                    got = (f"{list(saved.shape)} {saved.dtype}" if isinstance(saved, torch.Tensor)
+                           else type(saved).__name__)
+                    raise CheckpointError(f"{ckpt / 'tensors.pt'}: {where} is {got}, this run has "
+                                          f"{list(ref.shape)} {ref.dtype}")
+            elif isinstance(ref, dict):
+                if not isinstance(saved, dict):
+                    raise CheckpointError(f"{ckpt / 'state.json'}: {where} is a {type(saved).__name__}, not a dict")
+                for k, v in ref.items():
+                    if k not in saved:
+                        raise CheckpointError(f"{ckpt / 'state.json'}: {where}/{k} is missing")
+                    check_like(saved[k], v, f"{where}/{k}", ckpt)
+
+        for i, (state, ckpt) in enumerate(found):
+            ref = self._seed_state(i)  # this run's own state, as built: the shapes a checkpoint must have
+            for part in ("net", "loss", "env", "carrier", "counters", "member_rng", "explore"):
+                if part in ref:
+                    check_like(state.get(part), ref[part], part, ckpt)
+        try:
+            self._load_seed_states(states)
+        except Exception as e:  # noqa: BLE001 - a resealed checkpoint with wrong shapes or types: name it
+            raise CheckpointError(f"the checkpoint {', '.join(str(c) for _, c in found)} does not fit this run "
+                                  f"({type(e).__name__}: {first_line(e)})") from None
+        # what this run stores per transition (the keys _store writes), so that a memory of another shape is
+        # refused here rather than at the first write
+        fake = self.env.fake_tensordict().reshape(-1)[0]
+        shapes = {k: (fake.get(k).shape, fake.get(k).dtype) for k in REPLAY_KEYS}
+        if self.net.prior is not None:
+            with torch.no_grad():  # [S, K, A] of the frozen prior: what _store writes, per transition [K, A]
+                p = self.net.prior_values(fake["observation"].expand(len(self.seeds), -1))
+            shapes.update({k: (p.shape[1:], p.dtype) for k in PRIOR_KEYS})
         for i, (_, ckpt) in enumerate(found):
             try:
-                self.replay.loads(i, ckpt / "replay")
-            except (ValueError, OSError, RuntimeError) as e:
-                raise CheckpointError(f"the replay memory in {ckpt / 'replay'} cannot be loaded: {e}") from None
+                self.replay.loads(i, ckpt / "replay", shapes=shapes)
+            except Exception as e:  # noqa: BLE001 - any failure to read is a corrupt memory (e.g. a pickled sampler)
+                raise CheckpointError(f"the replay memory in {ckpt / 'replay'} cannot be loaded "
+                                      f"({type(e).__name__}: {first_line(e)})") from None
         # the files written after this checkpoint (by the run that was killed) are rewritten from it
         for i, d in enumerate(self.dirs):
             _write_csv_atomic(d / "metrics.csv", self.eval_rows[i])
@@ -477,8 +594,10 @@ class Trainer:
 
             if importlib.util.find_spec("tensorboard") is None:
                 raise ImportError("logger=tensorboard needs the tensorboard package: pip install -e '.[tensorboard]'")
-        if backend == "csv":
+        if backend == "csv":  # (which also refuses a link anywhere under logs/: the logger opens its files through links)
             restore_csv_scalars(self.dirs[i] / "logs", (state or {}).get("local", {}).get("scalars", {}))
+        else:
+            refuse_links(self.dirs[i] / "logs", inside=True)
         if state is not None:
             state = {**state, "log_dir": str(self.dirs[i]), "exp_name": "logs"}
         return get_logger(backend, logger_name=str(self.dirs[i]), experiment_name="logs", state_dict=state)

@@ -14,11 +14,26 @@ import math
 import os
 from pathlib import Path
 
+from rpf_torchrl.checkpoint import RunFolderError
 from rpf_torchrl.evaluation import AgentFileError, evaluate_agent, load_agent, render_episode, write_results
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = ROOT / "outputs" / "paper" / "agents" / "rpf.pt"
 SHIPPED_OUT = ROOT / "outputs" / "shipped_rpf"  # not next to the shipped agent: outputs/paper is committed
+
+
+def _check_writable(out: Path) -> None:
+    """Refuse an output folder that cannot take evaluation.json / evaluation.csv, naming it (one line)."""
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"error: --out {out} is a file, not a folder: evaluation.json and evaluation.csv are "
+                         "written into a folder (give a folder, e.g. --out " + str(out.parent / "eval") + ")")
+    for name in ("evaluation.json", "evaluation.csv"):
+        if (out / name).is_dir():
+            raise SystemExit(f"error: {out / name} is a folder: cannot write the results there")
+    existing = next(p for p in (out, *out.parents) if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise SystemExit(f"error: cannot write in {existing} (read-only or not a folder): use --out with a "
+                         "writable folder")
 
 
 def main(argv=None):
@@ -63,6 +78,13 @@ def main(argv=None):
         hint = (" (no agent is shipped yet: train one with `make train` and pass outputs/quick/rpf_seed0)"
                 if shipped else "")
         raise SystemExit(f"no checkpoint at {path}{hint}")
+    if args.out:
+        out = Path(args.out)
+    elif shipped:
+        out = SHIPPED_OUT
+    else:
+        out = path.parent if path.is_file() else path
+    _check_writable(out)  # before the (long) evaluation, not after it
     try:
         net, cfg = load_agent(path)
     except AgentFileError as e:
@@ -72,14 +94,11 @@ def main(argv=None):
     if args.gif and args.episode >= cfg.evaluation.num_episodes:
         raise SystemExit(f"error: --episode={args.episode} is outside the {cfg.evaluation.num_episodes} test "
                          f"episodes [0, {cfg.evaluation.num_episodes - 1}] (see --episodes)")
-    result = evaluate_agent(net, cfg, cv_safe=args.cv_safe, ood_speeds=args.speeds)
-    if args.out:
-        out = Path(args.out)
-    elif shipped:
-        out = SHIPPED_OUT
-    else:
-        out = path.parent if path.is_file() else path
-    jpath, cpath = write_results(result, out)
+    try:
+        result = evaluate_agent(net, cfg, cv_safe=args.cv_safe, ood_speeds=args.speeds)
+        jpath, cpath = write_results(result, out)
+    except (FloatingPointError, RunFolderError) as e:  # NaN Q-values in the test set; a full or read-only disk
+        raise SystemExit(f"error: {e}") from None
     ind = result["in_distribution"]
     print(f"agent {cfg.agent.name} ({cfg.agent.num_members} members), {result['num_episodes']} test episodes")
     for name, m in ind.items():

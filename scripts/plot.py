@@ -7,8 +7,10 @@ Figures whose inputs are missing (e.g. no evaluation.json yet) are skipped with 
 """
 
 import argparse
+import os
 from pathlib import Path
 
+from rpf_torchrl.checkpoint import RunFolderError
 from rpf_torchrl.plotting import plot_all
 
 
@@ -18,11 +20,16 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="output folder (default: SWEEP/figures)")
     p.add_argument("--min-step", type=int, default=None, help="leave out runs not yet at this step")
     args = p.parse_args(argv)
+    out = Path(args.sweep) / "figures" if args.out is None else Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"error: --out {out} is a file, not a folder (the figures are written into a folder)")
+    existing = next(q for q in (out, *out.parents) if q.exists())
+    if not os.access(existing, os.W_OK | os.X_OK):  # before the work, not after it
+        raise SystemExit(f"error: cannot write in {existing} (read-only): use --out with a writable folder")
     try:
-        paths = plot_all(args.sweep, Path(args.sweep) / "figures" if args.out is None else args.out,
-                         min_step=args.min_step)
-    except (FileNotFoundError, ValueError) as e:
-        raise SystemExit(f"error: {e}")
+        paths = plot_all(args.sweep, out, min_step=args.min_step)
+    except (FileNotFoundError, ValueError, RunFolderError) as e:
+        raise SystemExit(f"error: {e}") from None
     for path in paths:
         print(path)
     return paths

@@ -32,6 +32,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from rpf_torchrl.checkpoint import RunFolderError
 from rpf_torchrl.evaluation import AgentFileError
 from rpf_torchrl.analysis import STAGES as ANALYSES
 from rpf_torchrl.analysis import run_stage
@@ -110,8 +111,12 @@ def main(argv=None):
                     print(f"wrote {a.out}/milestones/{step}/summary.json (scale: {summary['scale']})")
             except (FileNotFoundError, ValueError) as e:  # an asked-for milestone missing or not evaluated
                 raise SystemExit(f"error: {e}") from None
-    except AgentFileError as e:  # a broken agent.pt in the sweep: one line naming it
+    except (AgentFileError, RunFolderError, FloatingPointError) as e:  # a broken agent.pt in the sweep, a full disk
         raise SystemExit(f"error: {e}") from None
+    except (FileNotFoundError, ValueError) as e:  # an empty, unevaluated or broken sweep: the stage to run
+        if a.stage in ("evaluate", "summarize"):
+            raise SystemExit(f"error: {e}") from None
+        raise
 
 
 if __name__ == "__main__":

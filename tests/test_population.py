@@ -92,7 +92,9 @@ def test_a_killed_population_resumes_regrouped(tmp_path):
 
 
 def test_population_refuses_a_partial_set_of_checkpoints(tmp_path):
-    base = TINY + ["training.seeds=[0,1]", "training.stop_after_steps=200"]
+    # seed 0 is past its first checkpoint (two versions): seed 1's missing one is not an interrupted first
+    # save, and starting again from step 0 would lose seed 0's work: refused, naming the folder
+    base = TINY + ["training.seeds=[0,1]", "training.stop_after_steps=400"]
     train(compose(base), run_dir=tmp_path)
     import shutil
 

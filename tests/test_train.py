@@ -231,9 +231,9 @@ def test_tensorboard_logger_without_the_package_fails_before_training(tmp_path, 
 
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboard" else real(name, *a))
-    with pytest.raises(ImportError, match="tensorboard"):
-        train(compose(TINY + ["logger=tensorboard"]), run_dir=tmp_path)
-    assert not (tmp_path / "metrics.csv").exists()
+    with pytest.raises(ValueError, match="needs the tensorboard package"):  # refused by the config check (issue 33)
+        train(compose(TINY + ["logger=tensorboard"]), run_dir=tmp_path / "run")
+    assert not (tmp_path / "run").exists()  # nothing built: no folder, no .lock
 
 
 @pytest.mark.parametrize("content", [b"", b"\x8a\x0b" * 500])

@@ -20,6 +20,7 @@ aligned batch, with the ``sample_keys`` (``bootstrap_mask`` ``[S K, M, K]`` bool
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Sequence
 
@@ -212,18 +213,71 @@ class PopulationReplayBuffer:
         rb.set_rng(self.samplers[i].generator)
         return rb
 
-    def dumps(self, i: int, path) -> None:
-        """Write seed ``i``'s memory as its single buffer's :meth:`~BootstrapReplayBuffer.dumps` would."""
-        self.single(i).dumps(path)
+    def dump_bytes(self, i: int) -> int:
+        """About how many bytes :meth:`dumps` writes for seed ``i`` (its filled slots, every key)."""
+        return self.lengths[i] * sum(v[0].numel() * v.element_size() for v in self._leaves.values())
 
-    def loads(self, i: int, path) -> None:
-        """Restore seed ``i``'s memory from a single buffer's (or :meth:`dumps`') folder."""
-        rb = BootstrapReplayBuffer(seed=self.seeds[i], **self._single_kwargs)
+    def _filled(self, i: int) -> BootstrapReplayBuffer:
+        """Seed ``i``'s memory as a single buffer of its filled slots only (capacity = length): what
+        :meth:`dumps` writes, so that a checkpoint is sized by what the memory holds, not by its capacity."""
+        n = self.lengths[i]
+        if n in (0, self.capacity):
+            return self.single(i)
+        rb = BootstrapReplayBuffer(seed=self.seeds[i], **{**self._single_kwargs, "capacity": n})
+        cap = self.capacity
+        rb.storage.set(torch.arange(n), TensorDict({k: v[i * cap : i * cap + n] for k, v in self._leaves.items()},
+                                                   batch_size=[n]))
+        rb.writer.load_state_dict({"_cursor": self.cursors[i], "_write_count": self.write_counts[i]})
+        rb.sampler.load_state_dict(self.samplers[i].state_dict())
+        rb.set_rng(self.samplers[i].generator)
+        return rb
+
+    def _stored_rows(self, path: Path) -> int | None:
+        """The rows of a dumped storage (its ``storage/meta.json``); None if there is no storage."""
+        meta = path / "storage" / "meta.json"
+        if not meta.is_file():
+            return None
+        try:
+            rows = json.loads(meta.read_text())["shape"][0]
+        except (OSError, ValueError, KeyError, IndexError, TypeError, RecursionError) as e:
+            raise ValueError(f"{meta} is unreadable ({type(e).__name__})") from None
+        if not (isinstance(rows, int) and 1 <= rows <= self.capacity):
+            raise ValueError(f"{meta} gives {rows!r} stored transitions; this memory holds 1 to "
+                             f"{self.capacity} (training.replay_capacity)")
+        return rows
+
+    def dumps(self, i: int, path) -> None:
+        """Write seed ``i``'s memory in its single buffer's :meth:`~BootstrapReplayBuffer.dumps` format, the
+        storage holding only the filled slots (a memory that is not yet full is written as a buffer of
+        capacity = its length; a full one exactly as the single buffer writes it)."""
+        self._filled(i).dumps(path)
+
+    def loads(self, i: int, path, *, shapes: dict | None = None) -> None:
+        """Restore seed ``i``'s memory from a single buffer's (or :meth:`dumps`') folder, written full
+        (capacity rows) or sized by its fill (fewer rows, never more than this memory's capacity).
+
+        ``shapes`` (``{key: (shape of one transition's value, dtype)}``): the stored keys must be these, with
+        these shapes and dtypes (a memory from another environment or a tampered one is refused here,
+        not at the next write)."""
+        rows = self._stored_rows(Path(path))
+        rb = BootstrapReplayBuffer(seed=self.seeds[i], **{**self._single_kwargs, "capacity": rows or self.capacity})
         rb.loads(Path(path))
         n, cap = len(rb), self.capacity
         writer = rb.writer.state_dict()
+        cursor, count = writer.get("_cursor"), writer.get("_write_count")
+        if not (isinstance(cursor, int) and isinstance(count, int) and 0 <= cursor < cap and count >= n
+                and (n == cap or cursor == n == count)):
+            raise ValueError(f"{Path(path) / 'writer'}: cursor {cursor!r} and write count {count!r} do not fit "
+                             f"a memory of {n} transitions and capacity {cap}")
         if n:
             stored = {k: rb.storage.leaf(k) for k in rb.storage.stored_keys()}
+            for key, (shape, dtype) in (shapes or {}).items():
+                value = stored.get(unravel_key(key))
+                if value is None:
+                    raise ValueError(f"{path}: the stored memory has no {key!r}")
+                if tuple(value.shape[1:]) != tuple(shape) or value.dtype != dtype:
+                    raise ValueError(f"{path}: {key!r} is stored as {list(value.shape[1:])} {value.dtype} per "
+                                     f"transition; this run stores {list(shape)} {dtype}")
             if not self._leaves:
                 self._allocate(TensorDict({k: v[:1] for k, v in stored.items()}, batch_size=[1]))
             for key, leaf in self._leaves.items():
