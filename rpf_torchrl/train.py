@@ -220,7 +220,9 @@ def check_finite_loss(loss: torch.Tensor, *, step: int, update: int, batch: Tens
     replay memory (the environment produced it), or none of them (the networks diverged)."""
     if not bool(torch.isfinite(loss).all()):
         where = f"non-finite loss {float(loss)} at step {step} (update {update})"
-        bad = nonfinite_entries(batch) if batch is not None else []
+        # only what the memory stored (an update may add its own, derived, entries to the batch)
+        stored = None if batch is None else batch.select(*LOSS_KEYS, *PRIOR_KEYS, strict=False)
+        bad = nonfinite_entries(stored) if stored is not None else []
         if bad:
             raise FloatingPointError(f"{where}: the sampled transitions hold non-finite values in {', '.join(bad)}; "
                                      "they came from the environment (its observations or rewards), not from "
@@ -334,6 +336,7 @@ class Trainer:
                     check_run_layout(self.run_dir, self.dirs, population=cfg.is_population, agent=cfg.agent.name)
             for d in self.dirs:
                 refuse_links(d / "checkpoint")
+                refuse_links(d / "snapshots", inside=True)  # agent files are written into snapshots/<step>/
                 refuse_links(d / "logs")  # and every link inside it: _make_logger
                 remove_temporaries(d, of=("metrics.csv", "train_log.csv", "agent.pt"))  # left by a kill
         except BaseException:

@@ -72,6 +72,12 @@ def _check_writable_run_dir(argv: list[str]) -> None:
         raise SystemExit(f"error: cannot create the run folder {folder}: {existing} {why}; give a writable "
                          f"{key[:-1]}=...")
     log = folder / "train.log"
+    # Hydra writes these through any link (appending to the log, rewriting .hydra/*.yaml): a crafted folder
+    # with a link there would have it write outside the run folder
+    for path in (log, folder / ".hydra", *sorted((folder / ".hydra").glob("*"))):
+        if path.is_symlink():
+            raise SystemExit(f"error: {path} is a symbolic link: Hydra would write through it; remove it or use "
+                             "another run folder")
     if log.exists() and not os.access(log, os.W_OK):
         raise SystemExit(f"error: cannot resume in {folder}: its log {log} is read-only")
 

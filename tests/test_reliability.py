@@ -310,6 +310,7 @@ def test_a_nan_loss_names_where_the_nan_came_from():
     with pytest.raises(FloatingPointError, match=r"step 7 \(update 3\).*non-finite values in next/reward \(1 of 6"):
         check_finite_loss(torch.tensor(float("nan")), step=7, update=3, batch=batch)
     batch["next", "reward"].zero_()
+    batch["td_error"] = torch.full((2, 3), float("nan"))  # derived by the update, not stored: not a source
     with pytest.raises(FloatingPointError, match="every sampled observation and reward finite: training diverged"):
         check_finite_loss(torch.tensor(float("nan")), step=7, update=3, batch=batch)
 
@@ -453,3 +454,23 @@ def test_a_run_folder_hydra_cannot_create_or_a_read_only_log_is_one_line(tmp_pat
     monkeypatch.setattr(os, "access", lambda p, mode, **k: False if Path(p).name == "train.log" else real(p, mode, **k))
     with pytest.raises(SystemExit, match=r"cannot resume in .*run: its log .*train.log is read-only"):
         script._check_writable_run_dir(["-m", f"hydra.sweep.dir={tmp_path / 'run'}"])
+
+
+@pytest.mark.parametrize("where", ["train.log", ".hydra", ".hydra/config.yaml"])
+def test_a_link_where_hydra_writes_is_refused_before_hydra_runs(tmp_path, victim, where):
+    folder = tmp_path / "run"
+    (folder / where).parent.mkdir(parents=True, exist_ok=True)
+    (folder / where).symlink_to(victim.parent if where == ".hydra" else victim)
+    proc = _script("train.py", *TINY, f"hydra.run.dir={folder}")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert proc.stderr.strip().splitlines()[-1] == (f"error: {folder / where} is a symbolic link: Hydra would write "
+                                                   "through it; remove it or use another run folder")
+    assert victim.read_text() == PRECIOUS and sorted(p.name for p in victim.parent.iterdir()) == ["victim.txt"]
+
+
+def test_a_snapshot_folder_that_is_a_link_is_refused(tmp_path, victim):
+    (tmp_path / "run" / "snapshots").mkdir(parents=True)
+    (tmp_path / "run" / "snapshots" / "100").symlink_to(victim.parent, target_is_directory=True)
+    with pytest.raises(RunFolderError, match=r"snapshots/100 is a symbolic link"):
+        train(compose(TINY + ["training.snapshot_steps=[100]"]), run_dir=tmp_path / "run")
+    assert sorted(p.name for p in victim.parent.iterdir()) == ["victim.txt"]
