@@ -559,6 +559,24 @@ class Trainer:
             for part in ("net", "loss", "env", "carrier", "counters", "member_rng", "explore"):
                 if part in ref:
                     check_like(state.get(part), ref[part], part, ckpt)
+            # Adam's moments: parameter j's must have the shape of this seed's part of parameter j (checked
+            # when the saved groups number the parameters as this run's do; an older one-group layout is
+            # renumbered on load)
+            saved_optim = state.get("optim")
+            if not (isinstance(saved_optim, dict) and isinstance(saved_optim.get("state"), dict)
+                    and isinstance(saved_optim.get("param_groups"), list)):
+                raise CheckpointError(f"{ckpt / 'state.json'}: optim is not an optimiser state")
+            groups = self.optim.param_groups
+            if [len(g.get("params", [])) if isinstance(g, dict) else -1 for g in saved_optim["param_groups"]] == \
+                    [len(g["params"]) for g in groups]:
+                params = [p for g in groups for p in g["params"]]
+                for j, moments in saved_optim["state"].items():
+                    if not (isinstance(j, int) and 0 <= j < len(params) and isinstance(moments, dict)):
+                        raise CheckpointError(f"{ckpt / 'state.json'}: optim/state has an entry {j!r} for no parameter")
+                    own = slice_members({"p": params[j].detach()}, i, self.cfg.agent.num_members)["p"]
+                    for name in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
+                        if name in moments:
+                            check_like(moments[name], own, f"optim/state/{j}/{name}", ckpt)
         try:
             self._load_seed_states(states)
         except Exception as e:  # noqa: BLE001 - a resealed checkpoint with wrong shapes or types: name it

@@ -375,7 +375,7 @@ def test_a_checkpoint_is_sized_by_what_the_memory_holds(tmp_path):
 
 # ------------------------------------------------------------------------------ 11. tampered checkpoints
 def _tampered(tmp_path, change):
-    base = TINY + ["training.total_steps=200"]
+    base = TINY + ["training.total_steps=300", "training.learning_starts=50"]  # with updates (Adam's moments)
     folder = tmp_path / "r"
     train(compose(base + ["training.stop_after_steps=100"]), run_dir=folder)
     version = next((folder / "checkpoint").glob("step_*"))
@@ -402,6 +402,15 @@ def _wrong_carrier_shape(version):
     save_state(state, version)
 
 
+def _wrong_adam_moment(version):
+    from rpf_torchrl.checkpoint import load_state, save_state
+
+    state = load_state(version)
+    j = next(iter(state["optim"]["state"]))
+    state["optim"]["state"][j]["exp_avg"] = state["optim"]["state"][j]["exp_avg"][:1].clone()
+    save_state(state, version)
+
+
 def _pickled_sampler(version):
     torch.save({"num_members": 10, "p_add": 0.5, "mask_rng_state": [object()]}, version / "replay" / "sampler" / "bootstrap_sampler.pt")
 
@@ -425,6 +434,7 @@ def _wrong_feature_count(version):
 @pytest.mark.parametrize("change, message", [
     (_wrong_weight_shape, r"tensors.pt: net/\S+ is \[\d+\] torch.float32, this run has \[\d+, "),
     (_wrong_carrier_shape, r"tensors.pt: carrier/observation is \[2, 26\] torch.float32, this run has \[2, 27\]"),
+    (_wrong_adam_moment, r"tensors.pt: optim/state/\d+/exp_avg is \[1"),
     (_pickled_sampler, r"replay memory in .* cannot be loaded \(UnpicklingError"),
     (_deeply_nested_state, r"state.json is not a checkpoint state: nested too deeply"),
     (_wrong_feature_count, r"'observation' is stored as \[26\] torch.float32 per transition; this run stores \[27\]"),
