@@ -686,9 +686,10 @@ class Trainer:
     def _update(self, n: int) -> None:
         loss_td = None
         for _ in range(n):
-            loss_td = update_step(self._sample(), self.loss, self.optim, self.updater)
+            batch = self._sample()
+            loss_td = update_step(batch, self.loss, self.optim, self.updater)
             self.updates += 1
-            check_finite_loss(loss_td["loss"], step=self.steps, update=self.updates)
+            check_finite_loss(loss_td["loss"], step=self.steps, update=self.updates, batch=batch)
         if loss_td is not None:
             per_seed = loss_td["loss_per_member"].view(len(self.seeds), -1).sum(1).tolist()
             for w, v in zip(self._windows, per_seed):

@@ -484,3 +484,22 @@ def test_a_snapshot_folder_that_is_a_link_is_refused(tmp_path, victim):
     with pytest.raises(RunFolderError, match=r"snapshots/100 is a symbolic link"):
         train(compose(TINY + ["training.snapshot_steps=[100]"]), run_dir=tmp_path / "run")
     assert sorted(p.name for p in victim.parent.iterdir()) == ["victim.txt"]
+
+
+def test_training_on_a_nan_reward_names_it(tmp_path, monkeypatch):
+    # the trainer hands the sampled batch to check_finite_loss: the message names the stored key, not "lower lr"
+    from rpf_torchrl.config import compose, to_config
+    from rpf_torchrl.train import Trainer
+
+    cfg = to_config(compose(["training=debug", "logger.backend=none", "logger.progress_bar=false"]))
+    trainer = Trainer(cfg, tmp_path / "run")
+    sample = trainer._sample
+
+    def poisoned():
+        batch = sample()
+        batch["next", "reward"][0, 0] = float("nan")
+        return batch
+
+    monkeypatch.setattr(trainer, "_sample", poisoned)
+    with pytest.raises(FloatingPointError, match=r"non-finite values in next/reward.*came from the environment"):
+        trainer.run()
