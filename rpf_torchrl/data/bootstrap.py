@@ -685,6 +685,17 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             if (path / name).exists():
                 raise ValueError(f"{path / name}: this buffer never writes it and does not load it (pickle)")
         check_memmap_sizes(path)
+        meta = path / "storage" / "meta.json"
+        try:
+            rows = json.loads(meta.read_text())["shape"][0] if meta.is_file() else None
+        except (OSError, ValueError, KeyError, IndexError, TypeError, RecursionError):
+            rows = None  # TorchRL's own load names the problem
+        if isinstance(rows, int) and rows != self.capacity:
+            raise ValueError(
+                f"{path} holds a storage of {rows} rows and this buffer has capacity {self.capacity}: a memory "
+                f"saved before it was full is sized by its fill; load it with BootstrapReplayBuffer(capacity={rows}, "
+                "...) (or PopulationReplayBuffer.loads, which takes either)"
+            )
         super().loads(path)
 
     def __repr__(self) -> str:
