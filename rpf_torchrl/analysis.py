@@ -26,6 +26,7 @@ or ``ValueError`` with a one-line message naming it.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import re
@@ -38,6 +39,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import torch
 
+from rpf_torchrl.checkpoint import write_replacing
 from rpf_torchrl.config import AgentConfig, NetworkConfig
 from rpf_torchrl.evaluation import (
     TestSet,
@@ -692,7 +694,9 @@ def plot_ablation(groups: dict[str, Path], path: str | Path, *, until: int) -> N
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=120, format=Path(path).suffix.lstrip(".") or "png")
+    write_replacing(path, buffer.getvalue())  # never through a link, never half-written
 
 
 # ------------------------------------------------------------------------------------ the CLI's stages

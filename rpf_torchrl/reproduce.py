@@ -141,7 +141,7 @@ def _copy_rows_up_to(src: Path, dst: Path, step: int) -> None:
     if not src.is_file():
         return
     lines = src.read_text().splitlines(keepends=True)
-    dst.write_text("".join(lines[:1] + [ln for ln in lines[1:] if ln.strip() and float(ln.split(",", 1)[0]) <= step]))
+    write_replacing(dst, "".join(lines[:1] + [ln for ln in lines[1:] if ln.strip() and float(ln.split(",", 1)[0]) <= step]))
 
 
 def summarize_milestones(folder: str | Path, out_dir: str | Path, *, milestone: int | None = None) -> dict[int, dict[str, Any]]:

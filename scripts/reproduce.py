@@ -32,7 +32,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rpf_torchrl.checkpoint import RunFolderError
+from rpf_torchrl.checkpoint import RunFolderError, write_replacing
 from rpf_torchrl.evaluation import AgentFileError
 from rpf_torchrl.analysis import STAGES as ANALYSES
 from rpf_torchrl.analysis import run_stage
@@ -90,7 +90,7 @@ def main(argv=None):
             raise SystemExit(f"error: {e}") from None
         print(text, end="")
         if a.json:
-            Path(a.json).write_text(json.dumps(_finite_or_null(data), indent=1, allow_nan=False) + "\n")
+            write_replacing(a.json, json.dumps(_finite_or_null(data), indent=1, allow_nan=False) + "\n")
         return
     try:
         if a.stage == "evaluate":
@@ -100,7 +100,7 @@ def main(argv=None):
                 table = claims_report(a.out) + "\n" + results_tables(a.out)
             except (FileNotFoundError, ValueError) as e:  # a missing or partial summary: one line naming it
                 raise SystemExit(f"error: {e}") from None
-            (Path(a.out) / "claims.md").write_text(table)
+            write_replacing(Path(a.out) / "claims.md", table)
             print(table, end="")
         else:
             if a.milestone is None:

@@ -503,3 +503,23 @@ def test_training_on_a_nan_reward_names_it(tmp_path, monkeypatch):
     monkeypatch.setattr(trainer, "_sample", poisoned)
     with pytest.raises(FloatingPointError, match=r"non-finite values in next/reward.*came from the environment"):
         trainer.run()
+
+
+def test_the_analysis_outputs_never_follow_a_link(tmp_path):
+    # reproduce.py's --json and claims.md, the milestone CSV copies and the ablation figure go through
+    # write_replacing: a link placed at the target is replaced, its target untouched
+    from rpf_torchrl.analysis import write_replacing as analysis_writer
+    from rpf_torchrl.reproduce import _copy_rows_up_to
+
+    victim = tmp_path / "victim"
+    victim.write_text("keep")
+    link = tmp_path / "out.csv"
+    link.symlink_to(victim)
+    src = tmp_path / "metrics.csv"
+    src.write_text("step,x\n0,1\n10,2\n")
+    _copy_rows_up_to(src, link, 5)
+    assert victim.read_text() == "keep" and not link.is_symlink() and link.read_text() == "step,x\n0,1\n"
+    link2 = tmp_path / "fig.png"
+    link2.symlink_to(victim)
+    analysis_writer(link2, b"png")
+    assert victim.read_text() == "keep" and link2.read_bytes() == b"png"
