@@ -165,12 +165,6 @@ def change_effects(seeds: int = 5) -> list[tuple[str, float, float]]:
     return out
 
 
-def evaluation_seconds(agent: str) -> float:
-    from rpf_torchrl.benchmarks.sweep import evaluation_seconds as ev
-
-    return ev(agent)
-
-
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(prog="bench.py speed", description=__doc__.split("\n\n")[0])
     p.add_argument("--baseline", default=None, help="a checkout to compare with (e.g. a worktree of 673eed2)")
@@ -179,6 +173,8 @@ def main(argv=None) -> dict:
     p.add_argument("--blocks", type=int, default=8, help="blocks per worker run (the fastest is kept)")
     p.add_argument("--steps", type=int, default=40, help="steps per block")
     a = p.parse_args(argv)
+    from rpf_torchrl.benchmarks.sweep import evaluation_seconds  # the sweep bench's timing of one evaluation
+
     torch.set_num_threads(1)
     roots = {"now": None} if a.baseline is None else {"baseline": Path(a.baseline), "now": None}
     configs = [("rpf", a.seeds), ("dqn", a.seeds), ("rpf", 1), ("dqn", 1)]
