@@ -16,7 +16,8 @@ before and after in the same process.
   from this checkout's population steps, RPF on one core and DQN on the other.
 * **Changes**: each measured both ways in this process — fused vs single-tensor Adam; one online forward
   over s and s′ together vs two; the loss's overhead over its bare network passes; the environment's
-  TorchRL overhead over the simulator's ``_step``; the sample's gathers over its index draws.
+  TorchRL overhead over the simulator's ``_step``; the sample's gathers over its index draws; the actor's
+  pass over every member against one over each agent's acting member only.
 """
 
 from __future__ import annotations
@@ -89,6 +90,37 @@ def matmul_floor(seeds: int = 5, members: int = 10, batch: int = 32) -> dict:
     return {"ms": total_ms, "gflop": flops / 1e9, "gflops": flops / total_ms / 1e6}
 
 
+def acting_member_q(net, obs_BO: torch.Tensor, member_B: torch.Tensor) -> torch.Tensor:
+    """``[B, A]``: Q of each row's acting member only (f + β p), its weights gathered from the population's and
+    the row zero-padded to 16 rows so that every block stays 64-byte aligned: the pass the bench times
+    against the trained actor's pass over all members (equal to it up to rounding)."""
+    from rpf_torchrl.modules.ensemble import _BoundLinear
+
+    S, K = net.population_size, net.num_members
+    B = obs_BO.shape[0]
+    idx = (torch.arange(B) // (B // S)) * K + member_B.to(torch.int64)  # each row's member, population-wide
+    with torch.no_grad():
+        x = torch.cat([obs_BO[:, None], obs_BO.new_zeros(B, 15, obs_BO.shape[-1])], 1)
+        q = 0.0
+        for trunk, scale in ((net.f, 1.0), (net.prior, net.prior_scale)):
+            if trunk is None:
+                continue
+            w = [t.index_select(0, idx) for t in trunk.weights()]
+            q = q + scale * trunk._run(x, [_BoundLinear(a, b) for a, b in zip(w[0::2], w[1::2])], inplace=True)
+    return q[:, 0]
+
+
+def acting_member_effect(net, obs_BO: torch.Tensor, member_B: torch.Tensor) -> tuple[float, float]:
+    """Milliseconds of the Thompson actor's network pass as trained (all ``K`` members of each row's agent)
+    and of :func:`acting_member_q` on the same rows."""
+
+    def all_members():
+        with torch.no_grad():
+            net(obs_BO)
+
+    return _timed(all_members), _timed(lambda: acting_member_q(net, obs_BO, member_B))
+
+
 def change_effects(seeds: int = 5) -> list[tuple[str, float, float]]:
     """``(change, before ms, after ms)``, each pair measured in this process on an RPF population."""
     import tempfile
@@ -155,6 +187,8 @@ def change_effects(seeds: int = 5) -> list[tuple[str, float, float]]:
 
             out.append(("env: the simulator's _step -> actor + TorchRL step_and_maybe_reset",
                         _timed(sim), _timed(wrapped)))
+            out.append(("actor: every member of every agent -> only each agent's acting member (not taken)",
+                        *acting_member_effect(net, td["observation"], td["ensemble_index"])))
         replay = tr.replay
 
         def draws():

@@ -56,3 +56,26 @@ def test_train_benchmark_prefills_a_population_with_a_prior():
     # the prefill's prior values come from one row of each seed (a population's prior needs S-divisible rows)
     sps = bench_train.measure("rpf", steps=100, warmup=100, num_envs=1, steps_per_collect=1, seeds=[0, 1], prefill=50)
     assert sps > 0
+
+
+def test_speed_bench_acting_member_pass_is_the_acting_members_q():
+    """The pass ``bench.py speed`` times against the actor's is the same Q (to rounding), so the ratio compares
+    like with like; and a population's rows use their own agent's member."""
+    import torch
+
+    from rpf_torchrl.benchmarks.speed import acting_member_effect, acting_member_q
+    from rpf_torchrl.modules.ensemble import EnsembleQNetwork
+
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=4, prior_scale=3.0, population_size=3)
+    obs = torch.rand(6, 27)
+    member = torch.tensor([0, 3, 1, 2, 3, 0])
+    full = net(obs)  # [6, 4, 6]
+    want = full[torch.arange(6), member]
+    got = acting_member_q(net, obs, member)
+    assert got.shape == want.shape
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    # another agent's member gives other values: the index is population-wide, not per agent
+    assert not torch.allclose(acting_member_q(net, obs, torch.zeros(6, dtype=torch.long)), want)
+    before, after = acting_member_effect(net, obs, member)
+    assert before > 0 and after > 0
