@@ -63,6 +63,12 @@ RESUMABLE_KEYS = frozenset({
     "experiment_name",
 })
 
+#: Config keys added after checkpoints were first written, each with the value that does what the code did
+#: before the key existed: a checkpoint without the key resumes under that value (and only that value).
+ADDED_KEYS = {
+    "training.timeouts": "drop",  # time-outs were always dropped before the option (paper III-G)
+}
+
 
 class CheckpointError(RuntimeError):
     """A checkpoint folder that is missing, incomplete or corrupt (the message names the file)."""
@@ -599,6 +605,7 @@ def _same(a: Any, b: Any) -> bool:
 def config_differences(saved: dict, current: dict, *, allowed: Iterable[str] = RESUMABLE_KEYS) -> list[str]:
     """The dotted keys whose values differ between two config dicts, except ``allowed``."""
     a, b = _flatten(saved), _flatten(current)
+    a.update({k: v for k, v in ADDED_KEYS.items() if k not in a and k in b})  # an older checkpoint's behaviour
     allowed = set(allowed)
     return [k for k in sorted(set(a) | set(b)) if k not in allowed and (k not in a or k not in b or not _same(a[k], b[k]))]
 
@@ -644,6 +651,7 @@ __all__ = [
     "CheckpointError",
     "CheckpointStore",
     "RESUMABLE_KEYS",
+    "ADDED_KEYS",
     "ResumeError",
     "RunFolderBusy",
     "RunLock",

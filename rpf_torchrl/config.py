@@ -32,6 +32,7 @@ from rpf_torchrl.envs.config import IntersectionConfig
 AGENTS = ("rpf", "dqn")
 INITS = ("keras", "torch", "xavier_normal")  # rpf_torchrl.modules.ensemble.INITS (checked equal in the tests)
 EXPLORATIONS = ("thompson", "egreedy")
+TIMEOUTS = ("drop", "bootstrap", "keras_rl")  # what the replay memory keeps of a timed-out episode's end
 LOGGERS = ("csv", "tensorboard", "none")
 
 
@@ -117,6 +118,10 @@ class TrainingConfig:
     num_threads: int = 1
     seeds: Optional[List[int]] = None
     snapshot_steps: List[int] = field(default_factory=list)  # steps at which to keep agent.pt in snapshots/<step>/
+    #: a timed-out episode's end in the replay memory: "drop" (paper III-G: its last transition is not stored),
+    #: "bootstrap" (stored, not terminal) or "keras_rl" (as the authors' keras-rl memory: stored, not terminal,
+    #: plus a reward-0 transition from the time-out state to the next episode's first state)
+    timeouts: str = "drop"
 
     def __post_init__(self) -> None:
         if self.seeds is not None:
@@ -132,6 +137,7 @@ class TrainingConfig:
                self.updates_per_step, f"(0, {MAX_UPDATES_PER_STEP}]")
         _check(self.checkpoint_interval >= 1, "training.checkpoint_interval", self.checkpoint_interval, "[1, inf)")
         _check(self.num_threads >= 1, "training.num_threads", self.num_threads, "[1, inf)")
+        _check(self.timeouts in TIMEOUTS, "training.timeouts", self.timeouts, f"{TIMEOUTS}")
         batch = self.num_envs * self.steps_per_collect
         for key, value in (("total_steps", self.total_steps), ("stop_after_steps", self.stop_after_steps)):
             if value is not None and value % batch:

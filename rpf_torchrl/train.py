@@ -147,6 +147,7 @@ def make_replay_buffer(cfg: Config, *, seeds: list[int]) -> PopulationReplayBuff
         p_add=cfg.agent.p_add,
         batch_size=cfg.agent.batch_size,
         sample_keys=keys,
+        drop_truncated=cfg.training.timeouts == "drop",
     )
 
 
@@ -664,16 +665,52 @@ class Trainer:
 
     def _store(self, data: TensorDict) -> None:
         """Store a collector batch ``[S n, T]``: seed ``i``'s rows ``[i n, (i+1) n)`` go to its buffer,
-        flattened as a single run's; with a prior, p(s) and p(s') of every member of the seed go along."""
+        flattened as a single run's; with a prior, p(s) and p(s') of every member of the seed go along.
+        With ``training.timeouts="keras_rl"`` each time-out's link to the next episode follows it."""
         S = len(self.seeds)
-        data = data.select(*REPLAY_KEYS).reshape(S, -1)
+        self._extend(data.select(*REPLAY_KEYS).reshape(S, -1))
+        if self.cfg.training.timeouts == "keras_rl":
+            links, keep = self._timeout_links(data)
+            if links is not None:
+                self._extend(links.reshape(S, -1), keep=keep.reshape(S, -1))
+
+    def _extend(self, data: TensorDict, keep: torch.Tensor | None = None) -> None:
+        S = len(self.seeds)
         if self.net.prior is not None:
             obs = torch.stack([data["observation"], data["next", "observation"]], 1)  # [S, 2, nT, O]
             p = self.net.prior_values(obs.reshape(-1, obs.shape[-1]))  # seed-grouped rows
             p = p.view(S, 2, data.shape[1], *p.shape[1:])
             data.set(PRIOR_KEYS[0], p[:, 0])
             data.set(PRIOR_KEYS[1], p[:, 1])
-        self.replay.extend(data)
+        self.replay.extend(data, keep=keep)
+
+    @torch.no_grad()
+    def _timeout_links(self, data: TensorDict) -> tuple[TensorDict | None, torch.Tensor | None]:
+        """What keras-rl's ``SequentialMemory`` adds after a time-out in the authors' code (the timed-out
+        step is stored as non-terminal, then ``backward(0., terminal=False)`` appends the time-out state, whose
+        successor in memory is the next episode's first state): the transitions ``(s_T, a, 0, s'_0)``, not
+        terminal, ``[S n, T]``, and which rows are time-outs (``None, None`` when none is). ``a`` is the
+        actor's action at ``s_T`` without exploration noise (Thompson: the episode's member's greedy action;
+        ε-greedy: the greedy action, so that the link draws no random number and a seed in a population
+        stays bit for bit the seed alone), where keras-rl's ``forward`` would explore."""
+        nxt = data.get("next")
+        timeout = nxt.get("truncated") & ~nxt.get("terminated")  # [S n, T, 1]
+        if not bool(timeout.any()):
+            return None, None
+        following = {k: torch.cat([data.get(k)[:, 1:], self.carrier.get(k).unsqueeze(1)], 1)
+                     for k in ("observation", "action_mask")}
+        act_in = nxt.select("observation", "action_mask", *(("ensemble_index",) if "ensemble_index" in nxt.keys()
+                                                              else ())).reshape(-1)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = self.actor(act_in)["action"].view_as(data.get("action"))
+        flag = torch.zeros_like(timeout)
+        links = TensorDict({
+            "observation": nxt.get("observation"), "action_mask": nxt.get("action_mask"), "action": action,
+            ("next", "observation"): following["observation"], ("next", "action_mask"): following["action_mask"],
+            ("next", "reward"): torch.zeros_like(nxt.get("reward")),
+            ("next", "done"): flag, ("next", "terminated"): flag, ("next", "truncated"): flag,
+        }, batch_size=data.shape)
+        return links, timeout.squeeze(-1)
 
     def _sample(self) -> TensorDict:
         """One member-aligned batch ``[S K, M]``: each seed's ``[K, M]`` from its own buffer."""

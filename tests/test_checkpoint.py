@@ -274,3 +274,14 @@ def test_restore_csv_scalars_rewrites_the_logger_files_to_the_checkpointed_rows(
     assert (scalars / "eval" / "return.csv").read_text() == "0,0.5\n200,0.25\n"
     assert (scalars / "time" / "x.csv").read_text() == "100,3.0\n"
     assert not (scalars / "train" / "late.csv").exists()
+
+
+def test_a_checkpoint_from_before_an_added_key_resumes_only_at_the_old_behaviour():
+    from rpf_torchrl.checkpoint import ADDED_KEYS, config_differences
+
+    assert ADDED_KEYS["training.timeouts"] == "drop"
+    old = {"training": {"total_steps": 10}}  # written before training.timeouts existed
+    assert config_differences(old, {"training": {"total_steps": 10, "timeouts": "drop"}}) == []
+    assert config_differences(old, {"training": {"total_steps": 10, "timeouts": "keras_rl"}}) == ["training.timeouts"]
+    # a key that is not an added one is still a difference when absent
+    assert config_differences(old, {"training": {"total_steps": 10, "num_envs": 1}}) == ["training.num_envs"]

@@ -15,3 +15,4 @@ stop_after_steps: null     # stop (as if killed) after this many steps, without 
 num_threads: 1             # torch intra-op threads per run (a multirun of 2 jobs uses both cores)
 seeds: null                # a population: train these seeds in lockstep in one process (overrides seed), e.g. [0,1,2,3,4]
 snapshot_steps: []         # keep a networks-only agent.pt at these steps in <run>/snapshots/<step>/, e.g. [500000,1000000,2000000]
+timeouts: drop             # a time-out's end in replay: drop (paper III-G), bootstrap (kept, not terminal), keras_rl (kept + a reward-0 link to the next episode, the authors' code)

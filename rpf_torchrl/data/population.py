@@ -134,17 +134,25 @@ class PopulationReplayBuffer:
         for key, value in data.items(include_nested=True, leaves_only=True):
             self._leaves[key] = torch.zeros((total, *value.shape[1:]), dtype=value.dtype)
 
-    def extend(self, data: TensorDictBase) -> None:
+    def extend(self, data: TensorDictBase, *, keep: torch.Tensor | None = None) -> None:
         """Store seed ``i``'s transitions ``data[i]`` (``[S, n]``) in its memory, each with fresh masks from
-        its own generator; time-outs are dropped first (``drop_truncated``), as its single buffer does."""
+        its own generator; time-outs are dropped first (``drop_truncated``), as its single buffer does.
+        ``keep`` (``[S, n]`` bool, optional): store only these rows (a seed's memory sees only its kept rows,
+        as its own buffer given just those)."""
         S = self.num_seeds
         if not isinstance(data, TensorDictBase) or data.ndim < 2 or data.shape[0] != S:
             raise ValueError(f"extend expects a TensorDict of batch [{S}, n], got "
                              f"{getattr(data, 'batch_size', type(data).__name__)}")
         n = data.shape[1:].numel()
+        if keep is not None:
+            if not isinstance(keep, torch.Tensor) or keep.dtype != torch.bool or keep.numel() != S * n:
+                raise ValueError(f"keep must be a bool tensor of {S * n} entries (batch {list(data.shape)}), got "
+                                 f"{getattr(keep, 'dtype', type(keep).__name__)} {list(getattr(keep, 'shape', []))}")
+            keep = keep.reshape(S, n)
         flat = data.reshape(S * n).exclude(MASK_KEY, BITS_KEY, "index")
         drop = timeout_rows(flat, self.truncated_key, self.terminated_key) if self.drop_truncated else None
-        keep = None if drop is None or not bool(drop.any()) else ~drop.view(S, n)
+        if drop is not None and bool(drop.any()):
+            keep = ~drop.view(S, n) if keep is None else keep & ~drop.view(S, n)
         rows, slots, logical, bits = [], [], [], []
         cap = self.capacity
         for i, sampler in enumerate(self.samplers):
