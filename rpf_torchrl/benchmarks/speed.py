@@ -17,7 +17,8 @@ before and after in the same process.
 * **Changes**: each measured both ways in this process — fused vs single-tensor Adam; one online forward
   over s and s′ together vs two; the loss's overhead over its bare network passes; the environment's
   TorchRL overhead over the simulator's ``_step``; the sample's gathers over its index draws; the actor's
-  pass over every member against one over each agent's acting member only.
+  pass over every member against one over each agent's acting member only; with ``--compile``, the simulator
+  and the loss under ``torch.compile``.
 """
 
 from __future__ import annotations
@@ -199,6 +200,77 @@ def change_effects(seeds: int = 5) -> list[tuple[str, float, float]]:
     return out
 
 
+def _thread_ms(f, *, blocks: int = 7, n: int = 30) -> float:
+    """CPU milliseconds of this thread per call of ``f`` (fastest of ``blocks`` blocks of ``n``): robust to
+    other processes on the core."""
+    for _ in range(3):
+        f()
+    best = float("inf")
+    for _ in range(blocks):
+        t0 = time.thread_time()
+        for _ in range(n):
+            f()
+        best = min(best, (time.thread_time() - t0) / n)
+    return 1e3 * best
+
+
+def compile_effects(seeds: int = 5, members: int = 10, batch: int = 32) -> list[tuple[str, float, float, str]]:
+    """``(change, eager ms, compiled ms, note)``: the simulator's step of ``seeds`` rows under TorchScript vs
+    ``torch.compile`` (``env.backend``), and the update's loss forward + backward (the trunk's functional passes,
+    the Double DQN target, Huber) eager vs ``torch.compile``; each note gives the compile time and how far
+    the results are apart. Slow (two compilations, ~1 min): ``bench.py speed --compile``."""
+    from rpf_torchrl.envs import IntersectionEnv
+    from rpf_torchrl.modules.ensemble import EnsembleQNetwork
+
+    out = []
+    runs = {}
+    for backend in ("jit", "compile"):
+        env = IntersectionEnv({"backend": backend}, batch_size=[seeds], seed=list(range(seeds)))
+        td = env.reset()
+        t0 = time.perf_counter()
+        obs = []
+        for _ in range(300):
+            td["action"] = torch.ones(seeds, dtype=torch.long)  # give way: always available
+            step, td = env.step_and_maybe_reset(td)
+            obs.append(step["next", "observation"].clone())
+        first = time.perf_counter() - t0
+        give_way = td.clone()
+        give_way["action"] = torch.ones(seeds, dtype=torch.long)
+        runs[backend] = (_thread_ms(lambda: env._step(give_way.clone())), torch.stack(obs), first)
+    diff = (runs["jit"][1] - runs["compile"][1]).abs().max().item()
+    out.append((f"simulator _step of {seeds} rows: TorchScript -> torch.compile", runs["jit"][0], runs["compile"][0],
+                f"first 300 steps {runs['compile'][2]:.0f} s with compilation; observations up to {diff:.1e} apart"))
+
+    net = EnsembleQNetwork(num_members=members, prior_scale=1.0, population_size=seeds)
+    G = seeds * members
+    g = torch.Generator().manual_seed(0)
+    s, s2 = torch.rand(G, batch, 27, generator=g), torch.rand(G, batch, 27, generator=g)
+    w = [t.detach().clone().requires_grad_(True) for t in net.f.weights()]
+    tw = [t.detach().clone() for t in net.f.weights()]
+    a = torch.randint(0, 6, (G, batch, 1), generator=g)
+    r = torch.rand(G, batch, generator=g)
+
+    def loss_fn(w, tw, s, s2, a, r):
+        with torch.no_grad():
+            a2 = net.f.functional(w, s2).argmax(-1, keepdim=True)
+            y = r + 0.99 * net.f.functional(tw, s2).gather(-1, a2).squeeze(-1)
+        q = net.f.functional(w, s).gather(-1, a).squeeze(-1)
+        return torch.nn.functional.huber_loss(q, y, reduction="sum", delta=10.0)
+
+    def step(fn):
+        return torch.autograd.grad(fn(w, tw, s, s2, a, r), w)
+
+    eager = _thread_ms(lambda: step(loss_fn))
+    t0 = time.perf_counter()
+    compiled_fn = torch.compile(loss_fn, dynamic=False)
+    step(compiled_fn)
+    seconds = time.perf_counter() - t0
+    gdiff = max((x - y).abs().max().item() for x, y in zip(step(loss_fn), step(compiled_fn)))
+    out.append((f"loss forward + backward ({G} members x {batch}): eager -> torch.compile", eager,
+                _thread_ms(lambda: step(compiled_fn)), f"{seconds:.0f} s to compile; gradients up to {gdiff:.1e} apart"))
+    return out
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(prog="bench.py speed", description=__doc__.split("\n\n")[0])
     p.add_argument("--baseline", default=None, help="a checkout to compare with (e.g. a worktree of 673eed2)")
@@ -206,6 +278,7 @@ def main(argv=None) -> dict:
     p.add_argument("--reps", type=int, default=3, help="alternations of baseline and this checkout")
     p.add_argument("--blocks", type=int, default=8, help="blocks per worker run (the fastest is kept)")
     p.add_argument("--steps", type=int, default=40, help="steps per block")
+    p.add_argument("--compile", action="store_true", help="also time the simulator and the loss under torch.compile")
     a = p.parse_args(argv)
     from rpf_torchrl.benchmarks.sweep import evaluation_seconds  # the sweep bench's timing of one evaluation
 
@@ -246,6 +319,10 @@ def main(argv=None) -> dict:
     print("changes, each measured both ways in this process (ms):")
     for what, before, after in change_effects(a.seeds):
         print(f"   {what}: {before:.3f} -> {after:.3f}")
+    if a.compile:
+        print("torch.compile, each measured both ways in this process (thread ms):")
+        for what, before, after, note in compile_effects(a.seeds):
+            print(f"   {what}: {before:.3f} -> {after:.3f} ({note})")
     return {"steps": {f"{k[0]}_{k[1]}_{k[2]}": v for k, v in res.items()}, "floor": floor, "projected_hours": hours}
 
 
