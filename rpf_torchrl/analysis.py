@@ -128,7 +128,8 @@ def _rates(e) -> dict[str, float]:
 def value_calibration(files: Sequence[Path], *, episodes: int | None = None) -> list[dict[str, Any]]:
     """Per agent file: the ensemble's mean Q of the chosen action at each fixed test episode's first decision
     against the discounted return the policy then got (:meth:`~rpf_torchrl.evaluation.Episodes.value_calibration`),
-    the share of decisions valued above 1 (the largest return there is), and the test outcome rates."""
+    the share of decisions valued above 1 (the largest return there is), Q along goal episodes k decisions before
+    the goal against γ^k (:meth:`~rpf_torchrl.evaluation.Episodes.values_before_goal`), and the test outcome rates."""
     rows = []
     for f in files:
         net, cfg = load_agent(f)
@@ -136,14 +137,16 @@ def value_calibration(files: Sequence[Path], *, episodes: int | None = None) -> 
         c = e.value_calibration(cfg.agent.gamma)
         rows.append({"agent": run_label(f), "path": str(f), "step": int(read_agent_file(f)["step"]),
                      "episodes": int(e.goal.size), **{k: c[k] for k in ("q0_mean", "return0_mean", "share_q_above_1")},
-                     **_rates(e)})
+                     "before_goal": e.values_before_goal(cfg.agent.gamma), **_rates(e)})
     return rows
 
 
 def format_calibration(rows: list[dict[str, Any]]) -> str:
     lines = [f"{r['agent']} at {r['step']:,}: Q at the first decision {r['q0_mean']:.3f}, discounted return "
              f"{r['return0_mean']:.3f}, decisions with mean Q above 1 {r['share_q_above_1']:.2f}, time-outs "
-             f"{r['timeout_rate']:.2f}" for r in rows]
+             f"{r['timeout_rate']:.2f}; along goal episodes, Q k decisions before the goal (γ^k): "
+             + ", ".join(f"k={k} {v['q_mean']:.3f} ({v['gamma_k']:.3f})" for k, v in r.get("before_goal", {}).items())
+             for r in rows]
     if len(rows) > 1:
         lines.append(f"mean over {len(rows)}: Q {np.mean([r['q0_mean'] for r in rows]):.3f}, return "
                      f"{np.mean([r['return0_mean'] for r in rows]):.3f}")

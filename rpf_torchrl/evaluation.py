@@ -112,6 +112,21 @@ class Episodes:
             "share_q_above_1": float((q > 1.0).mean()) if q.size else float("nan"),
         }
 
+    def values_before_goal(self, gamma: float, ks: Sequence[int] = (0, 1, 5, 10, 20)) -> dict[int, dict[str, float]]:
+        """Along the episodes that reached the goal: the mean over those episodes of the ensemble's mean Q of the
+        recommended action ``k`` decisions before the last one (``k = 0``: the decision whose step reached the
+        goal), against ``gamma**k``, the value of a policy that reaches the goal ``k`` decisions later with no
+        other reward (every other reward is ≤ 0, so a Q above it is an overestimate). Episodes shorter than
+        ``k + 1`` decisions are left out of ``k``'s mean (``n`` counts the rest)."""
+        out: dict[int, dict[str, float]] = {}
+        lengths = self.length.astype(int)
+        for k in ks:
+            rows = [n for n in range(lengths.size) if self.goal[n] and lengths[n] - 1 - k >= 0]
+            vals = [self.q_mean_TN[lengths[n] - 1 - k, n] for n in rows]
+            out[int(k)] = {"q_mean": float(np.mean(vals)) if vals else float("nan"),
+                           "gamma_k": float(gamma ** k), "n": len(vals)}
+        return out
+
     def cv_tail(self, *, top: float = 1.0) -> dict[str, Any]:
         """What makes c_v's top ``top`` % high: the median of |mean| (c_v's denominator) and of the std over
         members (its numerator, c_v × |mean|) of the recommended action, in the top and in the rest."""

@@ -112,6 +112,19 @@ def test_value_calibration_compares_q_at_the_start_with_the_discounted_return():
     assert c["share_q_above_1"] == pytest.approx(2 / 5) and c["gamma"] == 0.5
 
 
+def test_values_before_goal_read_q_k_decisions_before_each_goal():
+    nan = math.nan
+    # three episodes: goal after 3 decisions, goal after 2, a collision after 3 (left out)
+    eps = _episodes([[0.1, 0.1, 0.1], [0.1, 0.1, 0.1], [0.1, nan, 0.1]], [[5.0] * 3] * 3)
+    eps.goal = np.array([True, True, False])
+    eps.q_mean_TN = np.array([[0.7, 0.95, 9.0], [0.8, 1.1, 9.0], [1.0, nan, 9.0]])
+    v = eps.values_before_goal(0.9, ks=(0, 1, 2, 5))
+    assert v[0] == {"q_mean": pytest.approx((1.0 + 1.1) / 2), "gamma_k": 1.0, "n": 2}  # the goal decisions
+    assert v[1]["q_mean"] == pytest.approx((0.8 + 0.95) / 2) and v[1]["gamma_k"] == pytest.approx(0.9)
+    assert v[2] == {"q_mean": pytest.approx(0.7), "gamma_k": pytest.approx(0.81), "n": 1}  # episode 1 too short
+    assert v[5]["n"] == 0 and math.isnan(v[5]["q_mean"])
+
+
 def test_cv_by_situation_splits_the_decisions_by_where_the_ego_was():
     nan = math.nan
     # 5 decisions: standing (0.5 m/s), approaching (gap 20 m), crossing (gap -2 m), cleared (no gap) twice
