@@ -55,16 +55,17 @@ def _best(a: dict | None, b: dict) -> dict:
     return b if a is None or b["total"] < a["total"] else a
 
 
-def _timed(f, *, blocks: int = 15, n: int = 20) -> float:
-    """Milliseconds of one call of ``f``: the fastest of ``blocks`` blocks of ``n`` calls."""
+def _timed(f, *, blocks: int = 15, n: int = 20, clock=time.perf_counter) -> float:
+    """Milliseconds of one call of ``f``: the fastest of ``blocks`` blocks of ``n`` calls, on ``clock``
+    (``time.thread_time``: this thread's CPU time, robust to other processes on the core)."""
     for _ in range(3):
         f()
     best = float("inf")
     for _ in range(blocks):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(n):
             f()
-        best = min(best, (time.perf_counter() - t0) / n)
+        best = min(best, (clock() - t0) / n)
     return 1e3 * best
 
 
@@ -200,20 +201,6 @@ def change_effects(seeds: int = 5) -> list[tuple[str, float, float]]:
     return out
 
 
-def _thread_ms(f, *, blocks: int = 7, n: int = 30) -> float:
-    """CPU milliseconds of this thread per call of ``f`` (fastest of ``blocks`` blocks of ``n``): robust to
-    other processes on the core."""
-    for _ in range(3):
-        f()
-    best = float("inf")
-    for _ in range(blocks):
-        t0 = time.thread_time()
-        for _ in range(n):
-            f()
-        best = min(best, (time.thread_time() - t0) / n)
-    return 1e3 * best
-
-
 def compile_effects(seeds: int = 5, members: int = 10, batch: int = 32) -> list[tuple[str, float, float, str]]:
     """``(change, eager ms, compiled ms, note)``: the simulator's step of ``seeds`` rows under TorchScript vs
     ``torch.compile`` (``env.backend``), and the update's loss forward + backward (the trunk's functional passes,
@@ -236,7 +223,7 @@ def compile_effects(seeds: int = 5, members: int = 10, batch: int = 32) -> list[
         first = time.perf_counter() - t0
         give_way = td.clone()
         give_way["action"] = torch.ones(seeds, dtype=torch.long)
-        runs[backend] = (_thread_ms(lambda: env._step(give_way.clone())), torch.stack(obs), first)
+        runs[backend] = (_timed(lambda: env._step(give_way.clone()), blocks=7, n=30, clock=time.thread_time), torch.stack(obs), first)
     diff = (runs["jit"][1] - runs["compile"][1]).abs().max().item()
     out.append((f"simulator _step of {seeds} rows: TorchScript -> torch.compile", runs["jit"][0], runs["compile"][0],
                 f"first 300 steps {runs['compile'][2]:.0f} s with compilation; observations up to {diff:.1e} apart"))
@@ -260,14 +247,14 @@ def compile_effects(seeds: int = 5, members: int = 10, batch: int = 32) -> list[
     def step(fn):
         return torch.autograd.grad(fn(w, tw, s, s2, a, r), w)
 
-    eager = _thread_ms(lambda: step(loss_fn))
+    eager = _timed(lambda: step(loss_fn), blocks=7, n=30, clock=time.thread_time)
     t0 = time.perf_counter()
     compiled_fn = torch.compile(loss_fn, dynamic=False)
     step(compiled_fn)
     seconds = time.perf_counter() - t0
     gdiff = max((x - y).abs().max().item() for x, y in zip(step(loss_fn), step(compiled_fn)))
     out.append((f"loss forward + backward ({G} members x {batch}): eager -> torch.compile", eager,
-                _thread_ms(lambda: step(compiled_fn)), f"{seconds:.0f} s to compile; gradients up to {gdiff:.1e} apart"))
+                _timed(lambda: step(compiled_fn), blocks=7, n=30, clock=time.thread_time), f"{seconds:.0f} s to compile; gradients up to {gdiff:.1e} apart"))
     return out
 
 
