@@ -137,7 +137,8 @@ def value_calibration(files: Sequence[Path], *, episodes: int | None = None) -> 
         c = e.value_calibration(cfg.agent.gamma)
         rows.append({"agent": run_label(f), "path": str(f), "step": int(read_agent_file(f)["step"]),
                      "episodes": int(e.goal.size), **{k: c[k] for k in ("q0_mean", "return0_mean", "share_q_above_1")},
-                     "before_goal": e.values_before_goal(cfg.agent.gamma), **_rates(e)})
+                     "before_goal": e.values_before_goal(cfg.agent.gamma), "excess": e.value_excess(),
+                     **_rates(e)})
     return rows
 
 
@@ -146,6 +147,10 @@ def format_calibration(rows: list[dict[str, Any]]) -> str:
              f"{r['return0_mean']:.3f}, decisions with mean Q above 1 {r['share_q_above_1']:.2f}, time-outs "
              f"{r['timeout_rate']:.2f}; along goal episodes, Q k decisions before the goal (γ^k): "
              + ", ".join(f"k={k} {v['q_mean']:.3f} ({v['gamma_k']:.3f})" for k, v in r.get("before_goal", {}).items())
+             + ("; Q above " + ", ".join(f"{lv} {x:.2f}" for lv, x in r["excess"]["above"].items())
+                + f" of decisions (mean of those above 1 {r['excess']['mean_above_1']:.3f}, max {r['excess']['max']:.3f});"
+                f" standing {r['excess']['standing_share']:.2f} of decisions, {r['excess']['standing_above_1']:.2f} of"
+                f" them above 1 (moving {r['excess']['moving_above_1']:.2f})" if "excess" in r else "")
              for r in rows]
     if len(rows) > 1:
         lines.append(f"mean over {len(rows)}: Q {np.mean([r['q0_mean'] for r in rows]):.3f}, return "

@@ -112,6 +112,28 @@ class Episodes:
             "share_q_above_1": float((q > 1.0).mean()) if q.size else float("nan"),
         }
 
+    def value_excess(self, *, stopped_below: float = 1.0, levels: Sequence[float] = (1.0, 1.02, 1.05)) -> dict[str, Any]:
+        """How far the values above 1 (the largest return: only an overestimate exceeds it) go: the share of
+        decisions whose mean Q of the recommended action exceeds each of ``levels``, the mean and largest Q among
+        those above 1, and, for the decisions taken standing (ego below ``stopped_below`` m/s) and moving, their
+        share and the share of each above 1 (the standing loop is where the runaway grows)."""
+        alive = ~np.isnan(self.cv_TN)
+        q, v = self.q_mean_TN[alive], self.ego_speed_TN[alive]
+        standing = v < stopped_below
+        over = q[q > 1.0]
+
+        def share(x: np.ndarray) -> float:
+            return float(x.mean()) if x.size else float("nan")
+
+        return {
+            "above": {f"{lv:g}": share(q > lv) for lv in levels},
+            "mean_above_1": float(over.mean()) if over.size else float("nan"),
+            "max": float(q.max()) if q.size else float("nan"),
+            "standing_share": share(standing),
+            "standing_above_1": share(q[standing] > 1.0),
+            "moving_above_1": share(q[~standing] > 1.0),
+        }
+
     def values_before_goal(self, gamma: float, ks: Sequence[int] = (0, 1, 5, 10, 20)) -> dict[int, dict[str, float]]:
         """Along the episodes that reached the goal: the mean over those episodes of the ensemble's mean Q of the
         recommended action ``k`` decisions before the last one (``k = 0``: the decision whose step reached the

@@ -73,8 +73,9 @@ def test_calibration_agrees_with_the_evaluations(sweep):
         assert row["return0_mean"] == pytest.approx(ev["value_calibration"]["return0_mean"])
         assert row["timeout_rate"] == ev["in_distribution"]["greedy"]["timeout_rate"]
         assert set(row["before_goal"]) == {0, 1, 5, 10, 20} and row["before_goal"][1]["gamma_k"] == pytest.approx(0.99)
+        assert row["excess"]["above"]["1"] == pytest.approx(row["share_q_above_1"])  # the same decisions
     text = an.format_calibration(rows)
-    assert "rpf_seed1 at 300" in text and "mean over 3" in text and "k decisions before the goal" in text
+    assert "rpf_seed1 at 300" in text and "mean over 3" in text and "k decisions before the goal" in text and "standing" in text
 
 
 def test_waits_account_for_every_time_out_and_decision(sweep):

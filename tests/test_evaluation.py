@@ -125,6 +125,18 @@ def test_values_before_goal_read_q_k_decisions_before_each_goal():
     assert v[5]["n"] == 0 and math.isnan(v[5]["q_mean"])
 
 
+def test_value_excess_measures_how_far_values_exceed_1_standing_and_moving():
+    nan = math.nan
+    # 5 decisions: Q 1.1 standing, 0.9 standing, 1.01 moving, 0.5 moving, 1.3 moving; then the episode ended
+    eps = _episodes([[0.1, 0.1], [0.1, 0.1], [0.1, nan]], [[0.5, 10.0], [0.0, 10.0], [12.0, nan]])
+    eps.q_mean_TN = np.array([[1.1, 1.01], [0.9, 0.5], [1.3, nan]])
+    x = eps.value_excess(stopped_below=1.0)
+    assert x["above"] == {"1": pytest.approx(3 / 5), "1.02": pytest.approx(2 / 5), "1.05": pytest.approx(2 / 5)}
+    assert x["mean_above_1"] == pytest.approx((1.1 + 1.01 + 1.3) / 3) and x["max"] == pytest.approx(1.3)
+    assert x["standing_share"] == pytest.approx(2 / 5) and x["standing_above_1"] == pytest.approx(1 / 2)
+    assert x["moving_above_1"] == pytest.approx(2 / 3)
+
+
 def test_cv_by_situation_splits_the_decisions_by_where_the_ego_was():
     nan = math.nan
     # 5 decisions: standing (0.5 m/s), approaching (gap 20 m), crossing (gap -2 m), cleared (no gap) twice
