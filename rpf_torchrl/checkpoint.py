@@ -67,6 +67,7 @@ RESUMABLE_KEYS = frozenset({
 #: before the key existed: a checkpoint without the key resumes under that value (and only that value).
 ADDED_KEYS = {
     "training.timeouts": "drop",  # time-outs were always dropped before the option (paper III-G)
+    "training.fused_adam": False,  # checkpoints before the option were written by the single-tensor Adam
 }
 
 

@@ -122,6 +122,9 @@ class TrainingConfig:
     #: "bootstrap" (stored, not terminal) or "keras_rl" (as the authors' keras-rl memory: stored, not terminal,
     #: plus a reward-0 transition from the time-out state to the next episode's first state)
     timeouts: str = "drop"
+    #: Adam's fused CPU kernel where a population stays bit for bit its seeds (make_optimizer); false: the
+    #: single-tensor kernel everywhere, the numbers of the commits before it (787d046 and earlier) bit for bit
+    fused_adam: bool = True
 
     def __post_init__(self) -> None:
         if self.seeds is not None:

@@ -151,8 +151,9 @@ def make_replay_buffer(cfg: Config, *, seeds: list[int]) -> PopulationReplayBuff
     )
 
 
-def make_learner(net: EnsembleQNetwork, agent: AgentConfig):
-    """The member-aligned Double DQN loss, its ``HardUpdate`` and Adam over the trainable weights."""
+def make_learner(net: EnsembleQNetwork, agent: AgentConfig, *, fused_adam: bool = True):
+    """The member-aligned Double DQN loss, its ``HardUpdate`` and Adam over the trainable weights
+    (``fused_adam``: ``training.fused_adam``)."""
     loss, updater, optim = make_loss_and_updater(
         net,
         gamma=agent.gamma,
@@ -160,6 +161,7 @@ def make_learner(net: EnsembleQNetwork, agent: AgentConfig):
         double_dqn=agent.double_dqn,
         target_update_interval=agent.target_update_interval,
         lr=agent.lr,
+        fused_adam=fused_adam,
     )
     return loss, updater, optim
 
@@ -276,23 +278,6 @@ def _cat(states: list[dict]) -> dict:
     }
 
 
-def _regroup_optim_state(saved: dict, optim: torch.optim.Optimizer, params: list) -> dict:
-    """``saved`` (an optimiser state_dict) as ``optim`` can load it. A checkpoint written before the fused
-    parameter group (``make_optimizer``) holds every parameter in one group, its state keyed by the
-    parameter's position in ``params`` (``loss.parameters()``); the current groups number them group by
-    group. The state follows each parameter; the hyper-parameters are the saved group's."""
-    groups = optim.param_groups
-    if len(saved["param_groups"]) != 1 or len(groups) == 1:
-        return saved
-    position = {id(p): j for j, p in enumerate(params)}
-    now = [position[id(p)] for g in groups for p in g["params"]]  # current index -> position in params
-    new_index = {j: i for i, j in enumerate(now)}
-    hyper = {k: v for k, v in saved["param_groups"][0].items() if k not in ("params", "fused", "foreach")}
-    current = optim.state_dict()["param_groups"]
-    return {"state": {new_index[int(j)]: st for j, st in saved["state"].items()},
-            "param_groups": [{**g, **hyper} for g in current]}
-
-
 def own_member(values_KMKA: torch.Tensor, num_members: int) -> torch.Tensor:
     """``[S K, M, K, A]`` per-member values of sampled transitions → ``[S K, M, A]``, row ``j`` keeping
     its own member's (``j mod K``): the prior of the member a member-aligned row trains."""
@@ -352,7 +337,7 @@ class Trainer:
         self.net = EnsembleQNetwork.stack([make_network(acfg, seed=s) for s in self.seeds])
         self.actor, self.egreedy = make_actor(self.net, acfg, seeds=self.seeds)
         self.replay = make_replay_buffer(cfg, seeds=self.seeds)
-        self.loss, self.updater, self.optim = make_learner(self.net, acfg)
+        self.loss, self.updater, self.optim = make_learner(self.net, acfg, fused_adam=cfg.training.fused_adam)
         # The state the next step starts from ([S n]): TorchRL's Collector keeps it privately, with no public
         # way to save or restore it, so the trainer steps the env itself (see _collect) and checkpoints it.
         self.carrier = self.env.reset()
@@ -418,7 +403,7 @@ class Trainer:
         self.loss.load_state_dict(_cat([s["loss"] for s in states]))
         optim = states[0]["optim"]
         optim["state"] = {p: _cat([s["optim"]["state"][p] for s in states]) for p in optim["state"]}
-        self.optim.load_state_dict(_regroup_optim_state(optim, self.optim, list(self.loss.parameters())))
+        self.optim.load_state_dict(optim)
         self.updater.counter = states[0]["updater_counter"]
         env_state = _cat([s["env"] for s in states])
         extras = [s["env"]["_extra_state"] for s in states]

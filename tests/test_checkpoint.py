@@ -279,9 +279,12 @@ def test_restore_csv_scalars_rewrites_the_logger_files_to_the_checkpointed_rows(
 def test_a_checkpoint_from_before_an_added_key_resumes_only_at_the_old_behaviour():
     from rpf_torchrl.checkpoint import ADDED_KEYS, config_differences
 
-    assert ADDED_KEYS["training.timeouts"] == "drop"
+    assert ADDED_KEYS["training.timeouts"] == "drop" and ADDED_KEYS["training.fused_adam"] is False
     old = {"training": {"total_steps": 10}}  # written before training.timeouts existed
     assert config_differences(old, {"training": {"total_steps": 10, "timeouts": "drop"}}) == []
     assert config_differences(old, {"training": {"total_steps": 10, "timeouts": "keras_rl"}}) == ["training.timeouts"]
+    # written by the single-tensor Adam: resumes only with it
+    assert config_differences(old, {"training": {"total_steps": 10, "fused_adam": True}}) == ["training.fused_adam"]
+    assert config_differences(old, {"training": {"total_steps": 10, "fused_adam": False}}) == []
     # a key that is not an added one is still a difference when absent
     assert config_differences(old, {"training": {"total_steps": 10, "num_envs": 1}}) == ["training.num_envs"]

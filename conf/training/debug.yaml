@@ -16,3 +16,4 @@ num_threads: 1             # torch threads
 seeds: null                # a population's seeds (null: the single seed `seed`)
 snapshot_steps: []         # networks-only agent files kept at these steps, <run>/snapshots/<step>/agent.pt
 timeouts: drop             # a time-out's end in replay: drop (paper III-G), bootstrap, keras_rl (the authors' code)
+fused_adam: true           # Adam's fused CPU kernel (false: single-tensor, the older commits' numbers)

@@ -529,7 +529,8 @@ def make_ensemble_dqn_loss(
 FUSED_BLOCK = 64
 
 
-def make_optimizer(loss: LossModule, *, lr: float = 5e-4, population_size: int | None = None) -> torch.optim.Adam:
+def make_optimizer(loss: LossModule, *, lr: float = 5e-4, population_size: int | None = None,
+                   fused: bool = True) -> torch.optim.Adam:
     """Adam (Table II: η = 5e-4) over ``loss.parameters()`` — trainable weights only, never priors/targets.
 
     PyTorch's fused CPU kernel (``fused=True``, ~4× the single-tensor one here) on every tensor whose
@@ -543,8 +544,12 @@ def make_optimizer(loss: LossModule, *, lr: float = 5e-4, population_size: int |
     an agent trained inside a population still gets bit for bit the weights it gets alone
     (``tests/test_population.py``). ``population_size``: S (default: the loss's
     :class:`~rpf_torchrl.modules.EnsembleQNetwork`'s, else 1). The groups differ only in the kernel.
+    ``fused=False``: the single-tensor kernel on every tensor, one group (what training used before round 3's
+    speed work; its numbers differ from the fused kernel's in the last bits).
     """
     params = list(loss.parameters())
+    if not fused:
+        return torch.optim.Adam([{"params": params, "fused": False, "foreach": False}], lr=lr)
     if population_size is None:
         net = getattr(getattr(getattr(loss, "value_network", None), "module", None), "net", None)
         population_size = getattr(net, "population_size", 1)
@@ -563,6 +568,7 @@ def make_loss_and_updater(
     target_update_interval: int = 20_000,
     lr: float = 5e-4,
     use_action_mask: bool = True,
+    fused_adam: bool = True,
 ) -> tuple[EnsembleDQNLoss, HardUpdate, torch.optim.Adam]:
     """Loss, target updater and optimiser with the paper's defaults (Table II).
 
@@ -582,7 +588,7 @@ def make_loss_and_updater(
         use_action_mask=use_action_mask,
     )
     updater = HardUpdate(loss, value_network_update_interval=target_update_interval - 1)
-    return loss, updater, make_optimizer(loss, lr=lr)
+    return loss, updater, make_optimizer(loss, lr=lr, fused=fused_adam)
 
 
 def update_step(buffer, loss: LossModule, optim: torch.optim.Optimizer, updater: HardUpdate) -> TensorDictBase:
