@@ -618,6 +618,12 @@ def check_resume_config(saved: dict, current: dict, *, source: str | os.PathLike
         a, b = _flatten(saved), _flatten(current)
         key = diff[0]
         more = f" (and {len(diff) - 1} more: {', '.join(diff[1:4])}{'…' if len(diff) > 4 else ''})" if len(diff) > 1 else ""
+        if key in ADDED_KEYS and key not in a:  # written before the key existed: it ran as the key's old value
+            raise ResumeError(
+                f"{key}={b.get(key)!r}, but the checkpoint in {source} was written before {key} existed, by code "
+                f"that ran as {key}={ADDED_KEYS[key]!r}: resume it with {key}={ADDED_KEYS[key]!r}{more}, or use "
+                "another run folder or training.resume=false"
+            )
         raise ResumeError(
             f"{key}={b.get(key, '<absent>')!r} differs from the checkpoint's {a.get(key, '<absent>')!r} in {source}"
             f"{more}; only {', '.join(sorted(RESUMABLE_KEYS))} may change on resume: "

@@ -286,5 +286,9 @@ def test_a_checkpoint_from_before_an_added_key_resumes_only_at_the_old_behaviour
     # written by the single-tensor Adam: resumes only with it
     assert config_differences(old, {"training": {"total_steps": 10, "fused_adam": True}}) == ["training.fused_adam"]
     assert config_differences(old, {"training": {"total_steps": 10, "fused_adam": False}}) == []
+    from rpf_torchrl.checkpoint import ResumeError, check_resume_config
+
+    with pytest.raises(ResumeError, match=r"before training.fused_adam existed.*resume it with training.fused_adam=False"):
+        check_resume_config(old, {"training": {"total_steps": 10, "fused_adam": True}}, source="ckpt")
     # a key that is not an added one is still a difference when absent
     assert config_differences(old, {"training": {"total_steps": 10, "num_envs": 1}}) == ["training.num_envs"]
