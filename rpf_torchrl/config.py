@@ -32,7 +32,7 @@ from rpf_torchrl.envs.config import IntersectionConfig
 AGENTS = ("rpf", "dqn")
 INITS = ("keras", "torch", "xavier_normal")  # rpf_torchrl.modules.ensemble.INITS (checked equal in the tests)
 EXPLORATIONS = ("thompson", "egreedy")
-TIMEOUTS = ("drop", "bootstrap", "keras_rl")  # what the replay memory keeps of a timed-out episode's end
+TIMEOUTS = ("drop", "bootstrap", "keras_rl", "terminal")  # what the replay memory keeps of a timed-out episode's end
 LOGGERS = ("csv", "tensorboard", "none")
 
 
@@ -120,7 +120,9 @@ class TrainingConfig:
     snapshot_steps: List[int] = field(default_factory=list)  # steps at which to keep agent.pt in snapshots/<step>/
     #: a timed-out episode's end in the replay memory: "drop" (paper III-G: its last transition is not stored),
     #: "bootstrap" (stored, not terminal) or "keras_rl" (as the authors' keras-rl memory: stored, not terminal,
-    #: plus a reward-0 transition from the time-out state to the next episode's first state)
+    #: plus a reward-0 transition from the time-out state to the next episode's first state; the highway code)
+    #: or "terminal" (stored as terminal: what the authors' later intersection code does, its ``info`` being
+    #: a dict, outputs/paper_sweep/keras_check/authors_code.md)
     timeouts: str = "drop"
     #: Adam's fused CPU kernel where a population stays bit for bit its seeds (make_optimizer); false: the
     #: single-tensor kernel everywhere, the numbers of the commits before it (787d046 and earlier) bit for bit

@@ -651,9 +651,14 @@ class Trainer:
     def _store(self, data: TensorDict) -> None:
         """Store a collector batch ``[S n, T]``: seed ``i``'s rows ``[i n, (i+1) n)`` go to its buffer,
         flattened as a single run's; with a prior, p(s) and p(s') of every member of the seed go along.
-        With ``training.timeouts="keras_rl"`` each time-out's link to the next episode follows it."""
+        With ``training.timeouts="keras_rl"`` each time-out's link to the next episode follows it; with
+        ``"terminal"`` a time-out's last transition is stored as terminal (its target is its reward)."""
         S = len(self.seeds)
-        self._extend(data.select(*REPLAY_KEYS).reshape(S, -1))
+        stored = data.select(*REPLAY_KEYS)
+        if self.cfg.training.timeouts == "terminal":
+            nxt = stored.get("next")
+            stored.set(("next", "terminated"), nxt.get("terminated") | nxt.get("truncated"))
+        self._extend(stored.reshape(S, -1))
         if self.cfg.training.timeouts == "keras_rl":
             links, keep = self._timeout_links(data)
             if links is not None:

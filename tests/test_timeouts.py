@@ -1,6 +1,7 @@
 """``training.timeouts``: what the replay memory keeps of a timed-out episode's end — "drop" (paper III-G),
-"bootstrap" (the last transition kept, not terminal) and "keras_rl" (kept, plus the authors' keras-rl link
-from the time-out state to the next episode's first state, reward 0, not terminal)."""
+"bootstrap" (the last transition kept, not terminal), "keras_rl" (kept, plus the authors' keras-rl link
+from the time-out state to the next episode's first state, reward 0, not terminal) and "terminal" (kept as
+terminal)."""
 
 import pytest
 import torch
@@ -44,11 +45,12 @@ def _collect_and_store(mode, agent, steps=8):
         data = trainer._collect()
         collected.append((data.clone(), trainer.carrier.clone()))
         trainer._store(data)
+        assert (data == collected[-1][0]).all()  # storing leaves the collected batch as it was
     return trainer, collected
 
 
 @pytest.mark.parametrize("agent", ["rpf", "dqn"])
-@pytest.mark.parametrize("mode", ["drop", "bootstrap", "keras_rl"])
+@pytest.mark.parametrize("mode", ["drop", "bootstrap", "keras_rl", "terminal"])
 def test_each_mode_stores_what_it_says(mode, agent):
     trainer, collected = _collect_and_store(mode, agent)
     S, n, T = 2, 2, 25
@@ -61,6 +63,16 @@ def test_each_mode_stores_what_it_says(mode, agent):
         tout = stored[("next", "truncated")].squeeze(-1) & ~stored[("next", "terminated")].squeeze(-1)
         if mode == "drop":
             assert trainer.replay.lengths[i] == steps - timeouts and not bool(tout.any())
+            continue
+        if mode == "terminal":  # every time-out's last transition is kept, as terminal; nothing else changes
+            assert trainer.replay.lengths[i] == steps and not bool(tout.any())
+            trunc = stored[("next", "truncated")].squeeze(-1)
+            assert int(trunc.sum()) == timeouts and bool(stored[("next", "terminated")].squeeze(-1)[trunc].all())
+            assert bool(stored[("next", "done")].squeeze(-1)[trunc].all())
+            flat = torch.cat(rows)
+            assert torch.equal(stored[("next", "terminated")].squeeze(-1),
+                               (flat["next", "terminated"] | flat["next", "truncated"]).squeeze(-1))
+            assert torch.equal(stored["observation"], flat["observation"])
             continue
         assert int(tout.sum()) == timeouts  # every time-out's last transition is kept ...
         assert not bool(stored[("next", "terminated")][tout].any())  # ... as not terminal
@@ -96,10 +108,10 @@ def test_each_mode_stores_what_it_says(mode, agent):
         assert offset == trainer.replay.lengths[i]
 
 
-@pytest.mark.parametrize("agent", ["rpf", "dqn"])
-def test_a_seed_in_a_population_is_bitwise_the_seed_alone_with_keras_rl_links(agent, tmp_path):
+@pytest.mark.parametrize("agent,mode", [("rpf", "keras_rl"), ("dqn", "keras_rl"), ("rpf", "terminal")])
+def test_a_seed_in_a_population_is_bitwise_the_seed_alone_and_the_mode_changes_learning(agent, mode, tmp_path):
     short = ["training.total_steps=300", "evaluation.interval=150"]
-    base = TINY + short + [f"agent={agent}", "training.timeouts=keras_rl"]
+    base = TINY + short + [f"agent={agent}", f"training.timeouts={mode}"]
     train(compose(base + ["training.seeds=[3,1]"]), run_dir=tmp_path / "pop")
     train(compose(base + ["seed=1"]), run_dir=tmp_path / "alone")
     member = tmp_path / "pop" / f"{agent}_seed1"

@@ -15,5 +15,5 @@ stop_after_steps: null     # stop (as if killed) after this many steps, without 
 num_threads: 1             # torch intra-op threads per run (a multirun of 2 jobs uses both cores)
 seeds: null                # a population: train these seeds in lockstep in one process (overrides seed), e.g. [0,1,2,3,4]
 snapshot_steps: []         # keep a networks-only agent.pt at these steps in <run>/snapshots/<step>/, e.g. [500000,1000000,2000000]
-timeouts: drop             # a time-out's end in replay: drop (paper III-G), bootstrap (kept, not terminal), keras_rl (kept + a reward-0 link to the next episode, the authors' code)
+timeouts: drop             # a time-out's end in replay: drop (paper III-G), bootstrap (kept, not terminal), keras_rl (kept + a reward-0 link to the next episode, the authors' highway code), terminal (kept as terminal, the authors' later intersection code)
 fused_adam: true           # Adam's fused CPU kernel where bit-safe; false: the single-tensor kernel, bit for bit the commits before it (787d046)

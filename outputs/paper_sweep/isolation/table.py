@@ -1,0 +1,77 @@
+"""The isolation runs of issue 30 beside the claim-1 check, evaluation by evaluation.
+
+Reads each run's per-seed ``metrics.csv`` (copied into ``<run>/rpf_seed<s>/`` here; the check's from
+``../keras_check/``) and writes ``table.md``: for every evaluation step, each run's range over its seeds of the
+columns the check is judged on (issue 30 item 3), and, at each run's last evaluation, the check's criteria.
+Run from this folder: ``python table.py``.
+"""
+import csv
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RUNS = {  # name: (folder, what differs from the check)
+    "check": (HERE.parent / "keras_check", "the check itself: keras init, beta = 1, timeouts = drop"),
+    "prior0.7": (HERE / "prior0.7", "agent.prior_scale=0.7 (the prior as wide as the torch init's)"),
+    "keras_rl": (HERE / "keras_rl", "training.timeouts=keras_rl (the authors' time-out transition)"),
+}
+SEEDS = (0, 1, 2)
+
+
+def load(folder):
+    out = {}
+    for s in SEEDS:
+        m = folder / f"rpf_seed{s}" / "metrics.csv"
+        if m.exists():
+            with open(m) as f:
+                out[s] = {int(r["step"]): {k: float(v) for k, v in r.items() if k != "step"} for r in csv.DictReader(f)}
+    return out
+
+
+def rng(vals, fmt="{:.2f}"):
+    lo, hi = min(vals), max(vals)
+    return fmt.format(lo) if fmt.format(lo) == fmt.format(hi) else f"{fmt.format(lo)}…{fmt.format(hi)}"
+
+
+def cell(per_seed, step):
+    rows = [per_seed[s][step] for s in per_seed if step in per_seed[s]]
+    if len(rows) < len(SEEDS):
+        return "—"
+    to = rng([r["eval/timeout_rate"] for r in rows])
+    over = rng([r["eval/q0_mean"] - r["eval/return0_mean"] for r in rows], "{:+.2f}")
+    above = rng([100 * r["eval/share_q_above_1"] for r in rows], "{:.0f}")
+    ret = sum(r["eval/return"] for r in rows) / len(rows)
+    return f"{to} / {over} / {above}% / {ret:.2f}"
+
+
+def verdict(per_seed):
+    last = min(max(v) for v in per_seed.values())
+    late = {s: [per_seed[s][k]["eval/timeout_rate"] for k in per_seed[s] if 500_000 <= k <= last] for s in per_seed}
+    ok_to = all(max(v) <= 0.05 and sum(v) / len(v) <= 0.02 for v in late.values() if v)
+    ok_above = all(per_seed[s][last]["eval/share_q_above_1"] <= 0.10 for s in per_seed)
+    ok_q0 = all(abs(per_seed[s][last]["eval/q0_mean"] - per_seed[s][last]["eval/return0_mean"]) <= 0.15 for s in per_seed)
+    yn = lambda b: "yes" if b else "**no**"
+    return last, yn(ok_to), yn(ok_above), yn(ok_q0)
+
+
+def main():
+    data = {name: load(folder) for name, (folder, _) in RUNS.items()}
+    data = {k: v for k, v in data.items() if len(v) == len(SEEDS)}
+    steps = sorted({k for v in data.values() for s in v.values() for k in s if k >= 200_000})
+    lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
+             "/ mean test return, as ranges over seeds 0–2 (100 test episodes each, greedy, no criterion).", "",
+             "| step | " + " | ".join(data) + " |", "|---" * (len(data) + 1) + "|"]
+    for step in steps:
+        lines.append(f"| {step // 1000}k | " + " | ".join(cell(data[n], step) for n in data) + " |")
+    lines += ["", "The check's criteria (issue 30 item 3) at each run's last evaluation so far, from 500k: time-outs ≤ 0.05 at "
+              "every evaluation and ≤ 0.02 on average; Q > 1 in ≤ 10% of decisions; |Q at the first decision − return| "
+              "≤ 0.15 (the last two are judged at 1M).", "",
+              "| run | differs from the check by | last step | time-outs | Q > 1 ≤ 10% | Q within 0.15 |", "|---|---|---|---|---|---|"]
+    for n in data:
+        last, a, b, c = verdict(data[n])
+        lines.append(f"| {n} | {RUNS[n][1]} | {last // 1000}k | {a if last >= 500_000 else '—'} | {b} | {c} |")
+    (HERE / "table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
