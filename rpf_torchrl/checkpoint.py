@@ -58,6 +58,7 @@ RESUMABLE_KEYS = frozenset({
     "training.checkpoint_interval",  # when checkpoints are written changes no number (tests/test_train.py)
     "training.snapshot_steps",  # which agent files are kept changes no number (tests/test_snapshots.py)
     "training.resume",
+    "training.fork_from",  # read only when the run folder has no checkpoint of its own
     "logger.progress_bar",
     "logger.log_interval",
     "experiment_name",
@@ -611,6 +612,14 @@ def config_differences(saved: dict, current: dict, *, allowed: Iterable[str] = R
     return [k for k in sorted(set(a) | set(b)) if k not in allowed and (k not in a or k not in b or not _same(a[k], b[k]))]
 
 
+def config_changes(saved: dict, current: dict) -> dict[str, list]:
+    """``{dotted key: [saved value, current value]}`` for every key that differs, except
+    :data:`RESUMABLE_KEYS` (what a fork, ``training.fork_from``, changes of the run it starts from)."""
+    a, b = _flatten(saved), _flatten(current)
+    a.update({k: v for k, v in ADDED_KEYS.items() if k not in a and k in b})
+    return {k: [a.get(k, "<absent>"), b.get(k, "<absent>")] for k in config_differences(saved, current)}
+
+
 def check_resume_config(saved: dict, current: dict, *, source: str | os.PathLike) -> None:
     """Refuse to resume a checkpoint (``source``) written with another config, naming the first changed key."""
     diff = config_differences(saved, current)
@@ -658,6 +667,7 @@ __all__ = [
     "CheckpointError",
     "CheckpointStore",
     "RESUMABLE_KEYS",
+    "config_changes",
     "ADDED_KEYS",
     "ResumeError",
     "RunFolderBusy",

@@ -127,8 +127,16 @@ class TrainingConfig:
     #: Adam's fused CPU kernel where a population stays bit for bit its seeds (make_optimizer); false: the
     #: single-tensor kernel everywhere, the numbers of the commits before it (787d046 and earlier) bit for bit
     fused_adam: bool = True
+    #: another run's folder (a population's or a single run's) whose newest checkpoint of each seed this run
+    #: starts from when its own folder has none: weights, optimiser, replay memory, environments, RNGs and
+    #: the metrics so far; config keys may differ from that run's (the changes are logged and written to
+    #: each seed's fork.json), shapes may not. An intervention at step N without re-running the first N steps
+    fork_from: Optional[str] = None
 
     def __post_init__(self) -> None:
+        if self.fork_from is not None:
+            _check(bool(str(self.fork_from).strip()) and self.resume, "training.fork_from", self.fork_from,
+                   "null or a run folder, with training.resume=true (a fork is a resume from another folder)")
         if self.seeds is not None:
             seeds = list(self.seeds)
             _check(len(seeds) >= 1 and len(set(seeds)) == len(seeds) and all(0 <= x < 2**31 for x in seeds),

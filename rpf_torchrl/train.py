@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import logging
 import math
 import os
@@ -59,6 +60,7 @@ from rpf_torchrl.checkpoint import (
     RunFolderError,
     RunLock,
     check_resume_config,
+    config_changes,
     check_run_layout,
     load_state,
     refuse_links,
@@ -440,6 +442,20 @@ class Trainer:
     def checkpoint_dir(self, i: int = 0) -> Path:
         return self.dirs[i] / "checkpoint"
 
+    def _fork_dirs(self) -> list[Path]:
+        """Each seed's folder in ``training.fork_from``: laid out as this run's (a population's seed folders,
+        or a single run's folder), or, for a single run, that seed's folder in a population's."""
+        src = Path(self.cfg.training.fork_from).expanduser()
+        if self.cfg.is_population or not (src / "checkpoint").is_dir():
+            return [src / run_name(self.cfg.agent.name, s) for s in self.seeds]
+        return [src]
+
+    def _fork_stores(self) -> list[CheckpointStore]:
+        dirs = self._fork_dirs()
+        if any(d.resolve() == own.resolve() for d, own in zip(dirs, self.dirs)):
+            raise ResumeError(f"training.fork_from={self.cfg.training.fork_from!r} is this run's own folder")
+        return [CheckpointStore(d / "checkpoint") for d in dirs]
+
     def save_checkpoint(self) -> None:
         """Write a new checkpoint version of every seed (tensors + JSON, sealed with checksums) and publish
         each atomically; see :class:`~rpf_torchrl.checkpoint.CheckpointStore`."""
@@ -478,12 +494,20 @@ class Trainer:
             return steps
 
         found = [store.load(load_state) for store in self.checkpoints]
+        stores, fork = self.checkpoints, None
+        if not any(found) and self.cfg.training.fork_from is not None:
+            stores = self._fork_stores()
+            found = [store.load(load_state) for store in stores]
+            fork = [d for d, f in zip(self._fork_dirs(), found) if f is None]
+            if fork:
+                raise ResumeError(f"training.fork_from={self.cfg.training.fork_from!r}: no checkpoint in "
+                                  f"{', '.join(str(d) for d in fork)} to start from")
         if not any(found):
             return False
         missing = [str(d) for d, f in zip(self.dirs, found) if f is None]
         if missing:
             have = [(d, f[1]) for d, f in zip(self.dirs, found) if f is not None]
-            if all(len(self.checkpoints[self.dirs.index(d)].versions()) == 1 for d, _ in have):
+            if all(len(stores[self.dirs.index(d)].versions()) == 1 for d, _ in have):
                 # killed during the population's first round of saves (the seeds are saved one after the
                 # other): the seeds saved so far hold one version each, the others none. The step all seeds
                 # have is 0: every seed starts again from it (the same numbers), and the log says so
@@ -504,7 +528,7 @@ class Trainer:
                         "every seed from step %d", steps, common)
             warnings.warn(f"the population's newest checkpoints are at steps {steps} (a save was interrupted); "
                           f"resuming every seed from step {common}", RuntimeWarning, stacklevel=2)
-            found = [store.load(load_state, max_step=common) for store in self.checkpoints]
+            found = [store.load(load_state, max_step=common) for store in stores]
             if any(f is None for f in found):
                 raise ResumeError(f"the population's checkpoints are at steps {steps} and not every seed has "
                                   f"one at step {common}: use another run folder or training.resume=false")
@@ -512,7 +536,11 @@ class Trainer:
         for i, (state, ckpt) in enumerate(found):
             if not isinstance(state.get("config"), dict):
                 raise CheckpointError(f"{ckpt / 'state.json'} holds no config")
-            check_resume_config(state["config"], asdict(single_run_config(self.cfg, self.seeds[i])), source=ckpt)
+            own = asdict(single_run_config(self.cfg, self.seeds[i]))
+            if fork is None:
+                check_resume_config(state["config"], own, source=ckpt)
+            else:  # a fork: any key may differ (what differs is recorded); the shapes are checked below
+                fork.append(config_changes(state["config"], own))
             steps = step_of(state, ckpt)
             if self.cfg.training.total_steps < steps:
                 raise ResumeError(f"training.total_steps={self.cfg.training.total_steps} is below the step of the "
@@ -582,6 +610,13 @@ class Trainer:
             except Exception as e:  # noqa: BLE001 - any failure to read is a corrupt memory (e.g. a pickled sampler)
                 raise CheckpointError(f"the replay memory in {ckpt / 'replay'} cannot be loaded "
                                       f"({type(e).__name__}: {first_line(e)})") from None
+        if fork is not None:
+            for i, (d, (_, ckpt)) in enumerate(zip(self.dirs, found)):
+                record = {"forked_from": str(ckpt), "step": self.steps, "changed": fork[i]}
+                with replacing(d / "fork.json", "w") as f:
+                    json.dump(record, f, indent=1, default=str)
+                log.info("forked from %s at step %d; changed: %s", ckpt, self.steps,
+                         ", ".join(f"{k}={v[1]!r} (was {v[0]!r})" for k, v in fork[i].items()) or "nothing")
         # the files written after this checkpoint (by the run that was killed) are rewritten from it
         for i, d in enumerate(self.dirs):
             _write_csv_atomic(d / "metrics.csv", self.eval_rows[i])

@@ -17,3 +17,4 @@ seeds: null                # a population: train these seeds in lockstep in one 
 snapshot_steps: []         # keep a networks-only agent.pt at these steps in <run>/snapshots/<step>/, e.g. [500000,1000000,2000000]
 timeouts: drop             # a time-out's end in replay: drop (paper III-G), bootstrap (kept, not terminal), keras_rl (kept + a reward-0 link to the next episode, the authors' highway code), terminal (kept as terminal, the authors' later intersection code)
 fused_adam: true           # Adam's fused CPU kernel where bit-safe; false: the single-tensor kernel, bit for bit the commits before it (787d046)
+fork_from: null            # a run folder whose newest checkpoints this run starts from when it has none of its own (keys may differ, logged in fork.json)
