@@ -69,6 +69,7 @@ RESUMABLE_KEYS = frozenset({
 ADDED_KEYS = {
     "training.timeouts": "drop",  # time-outs were always dropped before the option (paper III-G)
     "training.fused_adam": False,  # checkpoints before the option were written by the single-tensor Adam
+    "agent.bootstrap_masks": "transition",  # a mask per transition, as before the option
 }
 
 

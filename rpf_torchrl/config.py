@@ -32,6 +32,7 @@ from rpf_torchrl.envs.config import IntersectionConfig
 AGENTS = ("rpf", "dqn")
 INITS = ("keras", "torch", "xavier_normal")  # rpf_torchrl.modules.ensemble.INITS (checked equal in the tests)
 EXPLORATIONS = ("thompson", "egreedy")
+MASK_MODES = ("transition", "position")  # rpf_torchrl.data.bootstrap.MASK_MODES (tested equal)
 TIMEOUTS = ("drop", "bootstrap", "keras_rl", "terminal")  # what the replay memory keeps of a timed-out episode's end
 LOGGERS = ("csv", "tensorboard", "none")
 
@@ -67,6 +68,9 @@ class AgentConfig:
     num_members: int = 10
     prior_scale: float = 1.0
     p_add: float = 0.5
+    #: what a bootstrap mask belongs to: "transition" (Algorithm 1) or "position" (the authors' Keras memory,
+    #: where once the memory is full every member sees every transition; BootstrapSampler's docstring)
+    bootstrap_masks: str = "transition"
     exploration: str = "thompson"
     eps_init: float = 1.0
     eps_end: float = 0.05
@@ -85,6 +89,7 @@ class AgentConfig:
         _check(self.num_members >= 1, "agent.num_members", self.num_members, "[1, inf)")
         _check(self.prior_scale >= 0, "agent.prior_scale", self.prior_scale, "[0, inf)")
         _check(0 < self.p_add <= 1, "agent.p_add", self.p_add, "(0, 1]")
+        _check(self.bootstrap_masks in MASK_MODES, "agent.bootstrap_masks", self.bootstrap_masks, f"{MASK_MODES}")
         _check(self.exploration in EXPLORATIONS, "agent.exploration", self.exploration, f"{EXPLORATIONS}")
         _check(0 <= self.eps_end <= self.eps_init <= 1, "agent.eps_init/eps_end",
                (self.eps_init, self.eps_end), "0 <= eps_end <= eps_init <= 1")

@@ -150,6 +150,7 @@ def make_replay_buffer(cfg: Config, *, seeds: list[int]) -> PopulationReplayBuff
         batch_size=cfg.agent.batch_size,
         sample_keys=keys,
         drop_truncated=cfg.training.timeouts == "drop",
+        masks=cfg.agent.bootstrap_masks,
     )
 
 

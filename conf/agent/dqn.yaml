@@ -7,6 +7,7 @@ name: dqn                  # run-folder and metric label
 num_members: 1             # a single network
 prior_scale: 0.0           # no prior network
 p_add: 1.0                 # every transition is used
+bootstrap_masks: transition  # masks all True either way (p_add = 1)
 exploration: egreedy       # epsilon-greedy on the masked greedy action
 eps_init: 1.0              # initial exploration constant (Table II)
 eps_end: 0.05              # final exploration constant (Table II)

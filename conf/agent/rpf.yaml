@@ -7,6 +7,7 @@ name: rpf                  # run-folder and metric label
 num_members: 10            # K, ensemble members
 prior_scale: 1.0           # beta, weight of the frozen randomized prior network
 p_add: 0.5                 # probability that a transition enters a member's bootstrap subset
+bootstrap_masks: transition  # a mask per transition (Algorithm 1) or per position from the oldest (position: the authors' Keras memory)
 exploration: thompson      # greedy with member nu, drawn uniformly per episode (Algorithm 1)
 gamma: 0.99                # discount factor
 lr: 5.0e-4                 # Adam learning rate

@@ -65,12 +65,22 @@ __all__ = [
 MASK_KEY = "bootstrap_mask"
 BITS_KEY = "bootstrap_bits"
 MAX_PACKED_MEMBERS = 63
+#: what a bootstrap mask belongs to: "transition" (Algorithm 1: drawn at insertion, kept for the
+#: transition's life) or "position" (the authors' Keras memory: a mask per position counted from the
+#: oldest transition, drawn while the memory fills; once full, the transitions slide through the positions)
+MASK_MODES = ("transition", "position")
 
 
 def _check_int(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
     return int(value)
+
+
+def _check_masks(value) -> str:
+    if value not in MASK_MODES:
+        raise ValueError(f"masks must be one of {MASK_MODES}, got {value!r}")
+    return value
 
 
 def _check_p_add(value) -> float:
@@ -135,6 +145,13 @@ class BootstrapSampler(Sampler):
             Default 0.5 (Table II). With 1 every mask is all True (the DQN baseline).
         mask_seed (int, optional): seed of the mask generator. ``None``: seeded from the OS.
         max_rounds (int): rejection rounds before the exact fallback. Default 8.
+        masks (str): ``"transition"`` (default, Algorithm 1): slot ``i``'s stored mask is its transition's.
+            ``"position"`` (the authors' Keras code, ``BootstrappingMemory`` on keras-rl's ``RingBuffer``):
+            the stored masks are a table over positions counted from the oldest transition, filled while
+            the memory fills and never redrawn; once the memory is full, the transition in slot ``i`` has
+            the mask of position ``(i - oldest) % capacity``, so each transition changes subsets at every
+            write and, over its life, is drawn by every member. The buffer keeps :attr:`oldest` (the slot
+            of the oldest transition once full, else 0) up to date.
 
     >>> from tensordict import TensorDict
     >>> storage = BootstrapStorage(100)
@@ -156,8 +173,11 @@ class BootstrapSampler(Sampler):
         p_add: float = 0.5,
         mask_seed: int | None = None,
         max_rounds: int = 8,
+        masks: str = "transition",
     ) -> None:
         self.num_members = _check_int("num_members", num_members, 1)
+        self.masks = _check_masks(masks)
+        self.oldest = 0  # "position": the slot of position 0 (the oldest transition once full); else 0
         self.p_add = _check_p_add(p_add)
         self.packed = self.num_members <= MAX_PACKED_MEMBERS
         self.storage_key = BITS_KEY if self.packed else MASK_KEY
@@ -182,6 +202,30 @@ class BootstrapSampler(Sampler):
     def draw_masks(self, n: int) -> torch.Tensor:
         """``[n, K]`` bool, i.i.d. Bernoulli(``p_add``), from the sampler's own mask generator."""
         return torch.rand(n, self.num_members, generator=self._mask_rng) < self.p_add
+
+    def new_masks(self, slots: torch.Tensor, length: int, capacity: int, stored: torch.Tensor | None) -> torch.Tensor:
+        """What to store under :attr:`storage_key` for new transitions written to ``slots`` (in write order)
+        of a memory holding ``length`` of ``capacity``: fresh masks (:meth:`draw_masks`) for every row with
+        ``masks="transition"``; with ``"position"``, fresh masks only for the rows that fill the memory, and
+        for the later ones the table's entry already at their slot (``stored``; the table is never redrawn),
+        so that no mask is drawn once the memory is full."""
+        n = slots.numel()
+        if self.masks == "transition":
+            return self.encode(self.draw_masks(n))
+        fresh = self.encode(self.draw_masks(max(0, min(n, capacity - length))))
+        if fresh.shape[0] == n:
+            return fresh
+        later = slots[fresh.shape[0]:]
+        table = stored[later] if stored is not None else None
+        if fresh.shape[0]:  # the slots filled by this very batch hold its fresh entries
+            new = later >= length
+            table = fresh[(later - length).clamp(min=0)] if table is None else \
+                torch.where(new.view(-1, *[1] * (fresh.dim() - 1)), fresh[(later - length).clamp(min=0)], table)
+        return torch.cat([fresh, table])
+
+    def _stored_or_none(self, storage) -> torch.Tensor | None:
+        leaf = getattr(storage, "leaf", None)
+        return None if leaf is None else leaf(self.storage_key)
 
     def encode(self, mask: torch.Tensor) -> torch.Tensor:
         """``[*N, K]`` bool → what is stored: ``[*N]`` packed ints (bit ``k`` = member ``k``), or the mask."""
@@ -278,10 +322,19 @@ class BootstrapSampler(Sampler):
             count, targets = hit.cumsum(1), self._targets(M, None)
         pos = torch.searchsorted(count, targets)
         if int(pos.max()) < C:  # rows' positions increase: the max is the M-th hits' max
-            return cand.gather(1, pos), {}
+            return self.to_slots(cand.gather(1, pos), n), {}
         if hit is None:
             hit = hit_bits.bool()
-        return self._complete_rows(stored, n, M, C, cand, hit), {}
+        return self.to_slots(self._complete_rows(stored, n, M, C, cand, hit), n), {}
+
+    def to_slots(self, positions: torch.Tensor, n: int) -> torch.Tensor:
+        """Storage slots of mask-table entries (the candidates are drawn as entries): the same tensor with
+        ``masks="transition"`` or before a ``"position"`` memory is full, else shifted by :attr:`oldest`."""
+        return positions if not self.oldest else (positions + self.oldest) % n
+
+    def to_positions(self, slots: torch.Tensor, n: int) -> torch.Tensor:
+        """Inverse of :meth:`to_slots`: where slot ``i``'s mask is stored."""
+        return slots if not self.oldest else (slots - self.oldest) % n
 
     def _targets(self, batch_size: int, bits_dtype: torch.dtype | None) -> torch.Tensor:
         # [K, M] int64: j = 1..M per row, times member k's bit (1 << k) for the packed count; cached.
@@ -350,7 +403,7 @@ class BootstrapSampler(Sampler):
     # ------------------------------------------------------------ TorchRL API
     def _empty(self) -> None:
         # The masks live in the storage and are emptied with it; the generator keeps running.
-        return
+        self.oldest = 0
 
     def state_dict(self) -> dict[str, Any]:
         return OrderedDict(
@@ -376,7 +429,8 @@ class BootstrapSampler(Sampler):
         self.load_state_dict(torch.load(Path(path) / "bootstrap_sampler.pt", weights_only=True))
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(num_members={self.num_members}, p_add={self.p_add})"
+        more = "" if self.masks == "transition" else f", masks={self.masks!r}"
+        return f"{type(self).__name__}(num_members={self.num_members}, p_add={self.p_add}{more})"
 
 
 class _BootstrapReads:
@@ -419,6 +473,10 @@ class _BootstrapReads:
                     "set rb.sample_keys to stored keys (None returns every one)"
                 )
             data = TensorDict(gathered, batch_size=index.shape)
+        if codec is not None and codec.oldest and codec.storage_key in data.keys():  # masks="position", full
+            idx = index if isinstance(index, torch.Tensor) and index.dtype != torch.bool else \
+                torch.arange(self.max_size)[index]
+            data.set(codec.storage_key, self.leaf(codec.storage_key)[codec.to_positions(idx, self.max_size)])
         if codec is not None and codec.packed and codec.storage_key in data.keys():
             data.set(MASK_KEY, codec.decode(data.pop(codec.storage_key)))
         return data
@@ -518,6 +576,8 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
             paper Sect. III-G. Default True.
         truncated_key, terminated_key (NestedKey): where those flags are read.
             Defaults ``("next", "truncated")``, ``("next", "terminated")``.
+        masks (str): ``"transition"`` (default, Algorithm 1) or ``"position"`` (the authors' Keras memory):
+            see :class:`BootstrapSampler`. Before the memory is full both are the same, bit for bit.
         sample_keys (list of NestedKey, optional): keys :meth:`sample` returns (plus ``index``);
             ``None`` (default) returns every stored key. Everything is stored either way; restricting
             the sample to what the loss reads (``loss.in_keys``) saves memory traffic per update.
@@ -551,6 +611,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         terminated_key: NestedKey = ("next", "terminated"),
         sample_keys: Sequence[NestedKey] | None = None,
         storage=None,
+        masks: str = "transition",
         **kwargs,
     ) -> None:
         if capacity is not None:
@@ -570,7 +631,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         self.drop_truncated = bool(drop_truncated)
         self.truncated_key = truncated_key
         self.terminated_key = terminated_key
-        sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed)
+        sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed, masks=masks)
         if storage is None:
             storage = BootstrapStorage(500_000 if capacity is None else capacity, keys=sample_keys, mask_codec=sampler)
         else:
@@ -597,12 +658,13 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
     def get_bootstrap_mask(self, index: torch.Tensor | None = None) -> torch.Tensor:
         """Stored masks as bool: ``[len(self), K]`` (``index=None``) or ``[*index.shape, K]``."""
         stored = self.sampler._stored_masks(self.storage)
-        return self.sampler.decode(stored[: len(self)] if index is None else stored[index])
+        index = torch.arange(len(self)) if index is None else index
+        return self.sampler.decode(stored[self.sampler.to_positions(index, self.capacity)])
 
     def set_bootstrap_mask(self, index: torch.Tensor, mask: torch.Tensor) -> None:
         """Overwrite the masks of stored transitions ``index`` with ``mask`` ``[*index.shape, K]`` bool."""
         stored = self.sampler._stored_masks(self.storage)
-        stored[index] = self.sampler.encode(mask)
+        stored[self.sampler.to_positions(index, self.capacity)] = self.sampler.encode(mask)
 
     def _drop_timeouts(self, data: TensorDictBase) -> TensorDictBase:
         """Remove ``truncated & ~terminated`` rows, vectorised (one boolean index over the batch)."""
@@ -634,8 +696,17 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         data = data.exclude(MASK_KEY, BITS_KEY)
         self._check_layout(data)
         sampler = self.sampler
-        data.set(sampler.storage_key, sampler.encode(sampler.draw_masks(n)))
-        return super().extend(data, update_priority=False)
+        length, cursor = len(self), self.writer.state_dict()["_cursor"]
+        slots = (cursor + torch.arange(n)) % self.capacity
+        data.set(sampler.storage_key, sampler.new_masks(slots, length, self.capacity, sampler._stored_or_none(self.storage)))
+        index = super().extend(data, update_priority=False)
+        self._sync_oldest()
+        return index
+
+    def _sync_oldest(self) -> None:
+        # masks="position": the mask table's position 0 is the oldest transition's slot once the memory is full
+        full = self.sampler.masks == "position" and len(self) == self.capacity
+        self.sampler.oldest = int(self.writer.state_dict()["_cursor"]) % self.capacity if full else 0
 
     def _check_layout(self, data: TensorDictBase) -> None:
         """Refuse a batch whose keys, per-transition shapes or dtypes differ from the stored ones (TorchRL's
@@ -697,6 +768,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
                 "...) (or PopulationReplayBuffer.loads, which takes either)"
             )
         super().loads(path)
+        self._sync_oldest()
 
     def __repr__(self) -> str:
         return (

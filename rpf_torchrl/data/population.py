@@ -66,7 +66,7 @@ class PopulationReplayBuffer:
     Keyword Args:
         seeds (list of int): one per agent; seed ``s``'s memory is ``BootstrapReplayBuffer(seed=s, ...)``.
         capacity, num_members, p_add, batch_size, drop_truncated, truncated_key, terminated_key,
-        sample_keys: as :class:`~rpf_torchrl.data.BootstrapReplayBuffer` (each seed's memory has
+        sample_keys, masks: as :class:`~rpf_torchrl.data.BootstrapReplayBuffer` (each seed's memory has
             ``capacity`` slots).
 
     >>> rb = PopulationReplayBuffer(seeds=[0, 1], capacity=100, num_members=3, batch_size=4)
@@ -92,13 +92,14 @@ class PopulationReplayBuffer:
         truncated_key: NestedKey = ("next", "truncated"),
         terminated_key: NestedKey = ("next", "terminated"),
         sample_keys: Sequence[NestedKey] | None = None,
+        masks: str = "transition",
     ) -> None:
         if len(seeds) == 0:
             raise ValueError("PopulationReplayBuffer needs at least one seed, got seeds=[]")
         # the single buffer's checks and messages, for one of them
         self._single_kwargs = dict(capacity=capacity, num_members=num_members, p_add=p_add, batch_size=batch_size,
                                    drop_truncated=drop_truncated, truncated_key=truncated_key,
-                                   terminated_key=terminated_key, sample_keys=sample_keys)
+                                   terminated_key=terminated_key, sample_keys=sample_keys, masks=masks)
         BootstrapReplayBuffer(seed=int(seeds[0]), **self._single_kwargs)
         self.seeds = [int(s) for s in seeds]
         self.capacity = _check_int("capacity", capacity, 1)
@@ -111,7 +112,7 @@ class PopulationReplayBuffer:
         self.samplers: list[BootstrapSampler] = []
         for s in self.seeds:
             sample_seed, mask_seed = derived_seeds(s)
-            sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed)
+            sampler = BootstrapSampler(num_members=num_members, p_add=p_add, mask_seed=mask_seed, masks=masks)
             sampler.generator = _new_generator(sample_seed)
             self.samplers.append(sampler)
         S = len(self.seeds)
@@ -164,13 +165,16 @@ class PopulationReplayBuffer:
             if k == 0:
                 continue
             index_i = torch.arange(self.cursors[i], self.cursors[i] + k) % cap
+            table = self._leaves.get(sampler.storage_key)
+            bits.append(sampler.new_masks(index_i, self.lengths[i], cap,
+                                          None if table is None else table[i * cap : (i + 1) * cap]))
             self.cursors[i] = (self.cursors[i] + k) % cap
             self.lengths[i] = min(self.lengths[i] + k, cap)
             self.write_counts[i] += k
+            self._sync_oldest(i)
             rows.append(rows_i)
             logical.append(index_i)
             slots.append(index_i + i * cap)
-            bits.append(sampler.encode(sampler.draw_masks(k)))
         if not rows:
             return
         rows_t, slots_t = torch.cat(rows), torch.cat(slots)
@@ -186,6 +190,12 @@ class PopulationReplayBuffer:
                 raise KeyError(f"{key!r} was not in the first stored batch; every batch must have the same keys")
             leaf.index_copy_(0, slots_t, value)
 
+    def _sync_oldest(self, i: int) -> None:
+        # masks="position": seed i's mask table starts at its oldest transition once its memory is full
+        sampler = self.samplers[i]
+        full = sampler.masks == "position" and self.lengths[i] == self.capacity
+        sampler.oldest = self.cursors[i] if full else 0
+
     # ------------------------------------------------------------------ sampling
     def _read_keys(self) -> list:
         return read_keys(self.sample_keys, list(self._leaves), self.samplers[0].storage_key)
@@ -198,6 +208,9 @@ class PopulationReplayBuffer:
         slots = torch.cat([idx + i * cap for i, idx in enumerate(index)]) if len(index) > 1 else index[0]
         out = self._gather(slots)
         codec = self.samplers[0]
+        if codec.storage_key in out and any(sm.oldest for sm in self.samplers):  # masks="position", full
+            table = torch.cat([sm.to_positions(idx, cap) + i * cap for i, (sm, idx) in enumerate(zip(self.samplers, index))])
+            out[codec.storage_key] = self._leaves[codec.storage_key][table]
         if codec.packed and codec.storage_key in out:
             out[MASK_KEY] = codec.decode(out.pop(codec.storage_key))
         out["index"] = torch.cat(index) if len(index) > 1 else index[0]
@@ -219,6 +232,7 @@ class PopulationReplayBuffer:
         rb.writer.load_state_dict({"_cursor": self.cursors[i], "_write_count": self.write_counts[i]})
         rb.sampler.load_state_dict(self.samplers[i].state_dict())
         rb.set_rng(self.samplers[i].generator)
+        rb._sync_oldest()
         return rb
 
     def dump_bytes(self, i: int) -> int:
@@ -238,6 +252,7 @@ class PopulationReplayBuffer:
         rb.writer.load_state_dict({"_cursor": self.cursors[i], "_write_count": self.write_counts[i]})
         rb.sampler.load_state_dict(self.samplers[i].state_dict())
         rb.set_rng(self.samplers[i].generator)
+        rb._sync_oldest()
         return rb
 
     def _stored_rows(self, path: Path) -> int | None:
@@ -294,6 +309,7 @@ class PopulationReplayBuffer:
                     raise KeyError(f"{path}: the stored memory has no {key!r}")
                 leaf[i * cap : i * cap + n] = value[:n]
         self.lengths[i], self.cursors[i], self.write_counts[i] = n, int(writer["_cursor"]), int(writer["_write_count"])
+        self._sync_oldest(i)
         self.samplers[i].load_state_dict(rb.sampler.state_dict())
         self.samplers[i].generator.set_state(rb.sampler.generator.get_state())
 
