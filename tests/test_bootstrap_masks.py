@@ -8,8 +8,9 @@ import torch
 from rpf_torchrl.config import compose
 from rpf_torchrl.train import train
 
-TINY = ["training=debug", "evaluation.interval=200", "evaluation.num_episodes=6", "logger.progress_bar=false",
-        "agent.target_update_interval=100", "logger.log_interval=100", "training.replay_capacity=450"]
+from .tiny_runs import TRAIN
+
+TINY = TRAIN + ["training.replay_capacity=450"]
 
 
 def _rows(path):

@@ -11,15 +11,9 @@ from rpf_torchrl.checkpoint import CheckpointError, ResumeError
 from rpf_torchrl.config import compose, to_config
 from rpf_torchrl.train import train
 
-TINY = [
-    "training=debug",
-    "evaluation.interval=200",
-    "evaluation.num_episodes=6",
-    "logger.progress_bar=false",
-    "agent.target_update_interval=100",
-    "logger.log_interval=100",
-    "training.total_steps=400",
-]
+from .tiny_runs import TRAIN
+
+TINY = TRAIN + ["training.total_steps=400"]
 POP = TINY + ["training.seeds=[0,1]"]
 
 

@@ -9,14 +9,9 @@ import torch
 from rpf_torchrl.config import compose, to_config
 from rpf_torchrl.train import Trainer, own_member, train
 
-TINY = [
-    "training=debug",
-    "evaluation.interval=200",
-    "evaluation.num_episodes=6",
-    "logger.progress_bar=false",
-    "agent.target_update_interval=100",
-    "logger.log_interval=100",
-]
+from .tiny_runs import TRAIN
+
+TINY = TRAIN
 
 
 def _bytes(path):

@@ -10,15 +10,9 @@ from omegaconf.errors import ValidationError
 from rpf_torchrl.config import compose, to_config
 from rpf_torchrl.train import Trainer, train
 
-TINY = [
-    "training=debug",
-    "evaluation.interval=200",
-    "evaluation.num_episodes=6",
-    "logger.progress_bar=false",
-    "agent.target_update_interval=100",
-    "logger.log_interval=100",
-    "env.max_time=3.0",  # time-outs every few decisions
-]
+from .tiny_runs import TRAIN
+
+TINY = TRAIN + ["env.max_time=3.0"]  # time-outs every few decisions
 
 
 def test_an_unknown_timeouts_mode_is_refused_naming_the_key():

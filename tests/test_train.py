@@ -12,14 +12,9 @@ from rpf_torchrl.checkpoint import ResumeError, RunFolderBusy
 from rpf_torchrl.config import compose, to_config
 from rpf_torchrl.train import Trainer, flush_denormal_enabled, train
 
-TINY = [
-    "training=debug",
-    "evaluation.interval=200",
-    "evaluation.num_episodes=6",
-    "logger.progress_bar=false",
-    "agent.target_update_interval=100",
-    "logger.log_interval=100",
-]
+from .tiny_runs import TRAIN
+
+TINY = TRAIN
 
 
 def _rows(path):
