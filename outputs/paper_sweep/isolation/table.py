@@ -13,6 +13,7 @@ RUNS = {  # name: (folder, what differs from the check)
     "check": (HERE.parent / "keras_check", "the check itself: keras init, beta = 1, timeouts = drop"),
     "prior0.7": (HERE / "prior0.7", "agent.prior_scale=0.7 (the prior as wide as the torch init's)"),
     "keras_rl": (HERE / "keras_rl", "training.timeouts=keras_rl (the authors' highway time-out transition)"),
+    "torch_init": (HERE / "torch_init", "agent.network.init=torch (nn.Linear's init; the round-2 ablation's)"),
     "position@700k": (HERE / "position_fork700k", "agent.bootstrap_masks=position (the authors' bootstrap memory), "
                       "forked from the check at 700k (training.fork_from; the same run before)"),
 }
