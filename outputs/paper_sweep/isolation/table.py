@@ -71,7 +71,9 @@ def main():
               "| run | differs from the check by | last step | time-outs | Q > 1 ≤ 10% | Q within 0.15 |", "|---|---|---|---|---|---|"]
     for n in data:
         last, a, b, c = verdict(data[n])
-        lines.append(f"| {n} | {RUNS[n][1]} | {last // 1000}k | {a if last >= 500_000 else '—'} | {b} | {c} |")
+        judged = last >= 1_000_000  # the share and the first-decision bars are judged at 1M
+        lines.append(f"| {n} | {RUNS[n][1]} | {last // 1000}k | {a if last >= 500_000 else '—'} | "
+                     f"{b if judged else '—'} | {c if judged else '—'} |")
     (HERE / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
