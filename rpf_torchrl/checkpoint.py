@@ -605,20 +605,19 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
-def config_differences(saved: dict, current: dict, *, allowed: Iterable[str] = RESUMABLE_KEYS) -> list[str]:
-    """The dotted keys whose values differ between two config dicts, except ``allowed``."""
+def config_changes(saved: dict, current: dict, *, allowed: Iterable[str] = RESUMABLE_KEYS) -> dict[str, list]:
+    """``{dotted key: [saved value, current value]}`` for every key whose value differs between two config
+    dicts, except ``allowed`` (what a fork, ``training.fork_from``, changes of the run it starts from)."""
     a, b = _flatten(saved), _flatten(current)
     a.update({k: v for k, v in ADDED_KEYS.items() if k not in a and k in b})  # an older checkpoint's behaviour
     allowed = set(allowed)
-    return [k for k in sorted(set(a) | set(b)) if k not in allowed and (k not in a or k not in b or not _same(a[k], b[k]))]
+    return {k: [a.get(k, "<absent>"), b.get(k, "<absent>")] for k in sorted(set(a) | set(b))
+            if k not in allowed and (k not in a or k not in b or not _same(a[k], b[k]))}
 
 
-def config_changes(saved: dict, current: dict) -> dict[str, list]:
-    """``{dotted key: [saved value, current value]}`` for every key that differs, except
-    :data:`RESUMABLE_KEYS` (what a fork, ``training.fork_from``, changes of the run it starts from)."""
-    a, b = _flatten(saved), _flatten(current)
-    a.update({k: v for k, v in ADDED_KEYS.items() if k not in a and k in b})
-    return {k: [a.get(k, "<absent>"), b.get(k, "<absent>")] for k in config_differences(saved, current)}
+def config_differences(saved: dict, current: dict, *, allowed: Iterable[str] = RESUMABLE_KEYS) -> list[str]:
+    """The dotted keys whose values differ between two config dicts, except ``allowed``."""
+    return list(config_changes(saved, current, allowed=allowed))
 
 
 def check_resume_config(saved: dict, current: dict, *, source: str | os.PathLike) -> None:

@@ -495,14 +495,15 @@ class Trainer:
             return steps
 
         found = [store.load(load_state) for store in self.checkpoints]
-        stores, fork = self.checkpoints, None
+        stores, changes = self.checkpoints, None  # changes: a fork's changed keys per seed
         if not any(found) and self.cfg.training.fork_from is not None:
             stores = self._fork_stores()
             found = [store.load(load_state) for store in stores]
-            fork = [d for d, f in zip(self._fork_dirs(), found) if f is None]
-            if fork:
+            absent = [str(store.root.parent) for store, f in zip(stores, found) if f is None]
+            if absent:
                 raise ResumeError(f"training.fork_from={self.cfg.training.fork_from!r}: no checkpoint in "
-                                  f"{', '.join(str(d) for d in fork)} to start from")
+                                  f"{', '.join(absent)} to start from")
+            changes = []
         if not any(found):
             return False
         missing = [str(d) for d, f in zip(self.dirs, found) if f is None]
@@ -538,10 +539,10 @@ class Trainer:
             if not isinstance(state.get("config"), dict):
                 raise CheckpointError(f"{ckpt / 'state.json'} holds no config")
             own = asdict(single_run_config(self.cfg, self.seeds[i]))
-            if fork is None:
+            if changes is None:
                 check_resume_config(state["config"], own, source=ckpt)
             else:  # a fork: any key may differ (what differs is recorded); the shapes are checked below
-                fork.append(config_changes(state["config"], own))
+                changes.append(config_changes(state["config"], own))
             steps = step_of(state, ckpt)
             if self.cfg.training.total_steps < steps:
                 raise ResumeError(f"training.total_steps={self.cfg.training.total_steps} is below the step of the "
@@ -611,13 +612,13 @@ class Trainer:
             except Exception as e:  # noqa: BLE001 - any failure to read is a corrupt memory (e.g. a pickled sampler)
                 raise CheckpointError(f"the replay memory in {ckpt / 'replay'} cannot be loaded "
                                       f"({type(e).__name__}: {first_line(e)})") from None
-        if fork is not None:
+        if changes is not None:
             for i, (d, (_, ckpt)) in enumerate(zip(self.dirs, found)):
-                record = {"forked_from": str(ckpt), "step": self.steps, "changed": fork[i]}
+                record = {"forked_from": str(ckpt), "step": self.steps, "changed": changes[i]}
                 with replacing(d / "fork.json", "w") as f:
                     json.dump(record, f, indent=1, default=str)
                 log.info("forked from %s at step %d; changed: %s", ckpt, self.steps,
-                         ", ".join(f"{k}={v[1]!r} (was {v[0]!r})" for k, v in fork[i].items()) or "nothing")
+                         ", ".join(f"{k}={v[1]!r} (was {v[0]!r})" for k, v in changes[i].items()) or "nothing")
         # the files written after this checkpoint (by the run that was killed) are rewritten from it
         for i, d in enumerate(self.dirs):
             _write_csv_atomic(d / "metrics.csv", self.eval_rows[i])

@@ -223,10 +223,6 @@ class BootstrapSampler(Sampler):
                 torch.where(new.view(-1, *[1] * (fresh.dim() - 1)), fresh[(later - length).clamp(min=0)], table)
         return torch.cat([fresh, table])
 
-    def _stored_or_none(self, storage) -> torch.Tensor | None:
-        leaf = getattr(storage, "leaf", None)
-        return None if leaf is None else leaf(self.storage_key)
-
     def encode(self, mask: torch.Tensor) -> torch.Tensor:
         """``[*N, K]`` bool → what is stored: ``[*N]`` packed ints (bit ``k`` = member ``k``), or the mask."""
         if mask.shape[-1] != self.num_members or mask.dtype != torch.bool:
@@ -698,7 +694,7 @@ class BootstrapReplayBuffer(TensorDictReplayBuffer):
         sampler = self.sampler
         length, cursor = len(self), self.writer.state_dict()["_cursor"]
         slots = (cursor + torch.arange(n)) % self.capacity
-        data.set(sampler.storage_key, sampler.new_masks(slots, length, self.capacity, sampler._stored_or_none(self.storage)))
+        data.set(sampler.storage_key, sampler.new_masks(slots, length, self.capacity, self.storage.leaf(sampler.storage_key)))
         index = super().extend(data, update_priority=False)
         self._sync_oldest()
         return index
