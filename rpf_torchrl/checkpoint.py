@@ -70,6 +70,7 @@ ADDED_KEYS = {
     "training.timeouts": "drop",  # time-outs were always dropped before the option (paper III-G)
     "training.fused_adam": False,  # checkpoints before the option were written by the single-tensor Adam
     "agent.bootstrap_masks": "transition",  # a mask per transition, as before the option
+    "agent.network.prior_joint_hidden": None,  # the prior was always f's architecture before the option
 }
 
 

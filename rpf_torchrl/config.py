@@ -49,6 +49,7 @@ class NetworkConfig:
     slot_hidden: List[int] = field(default_factory=lambda: [32, 16])
     ego_hidden: int = 16
     joint_hidden: int = 64
+    prior_joint_hidden: Optional[int] = None  # the prior's joint width; None = joint_hidden (the authors')
     dueling: bool = True
     init: str = "keras"  # the authors' Keras 2.3.1 init (EnsembleQNetwork's docstring)
 
@@ -58,6 +59,8 @@ class NetworkConfig:
                "agent.network.slot_hidden", list(self.slot_hidden), "non-empty lists of sizes >= 1")
         _check(self.ego_hidden >= 1, "agent.network.ego_hidden", self.ego_hidden, "[1, inf)")
         _check(self.joint_hidden >= 1, "agent.network.joint_hidden", self.joint_hidden, "[1, inf)")
+        _check(self.prior_joint_hidden is None or self.prior_joint_hidden >= 1, "agent.network.prior_joint_hidden",
+               self.prior_joint_hidden, "null or [1, inf)")
 
 
 @dataclass
@@ -287,10 +290,15 @@ def memory_estimate(cfg: "Config") -> dict[str, float]:
     n = a.network
     slots, slot_in, ego_in = 4, 6, 3
     widths = [slot_in, *n.slot_hidden]
-    per_member = (sum(i * o + o for i, o in zip(widths, widths[1:])) + ego_in * n.ego_hidden + n.ego_hidden
-                  + (slots * widths[-1] + n.ego_hidden) * n.joint_hidden + n.joint_hidden
-                  + n.joint_hidden * (A + 1) + A + 1)
-    copies = 6 if a.prior_scale > 0 else 5  # weights, target, grad, Adam's 2 moments (+ the frozen prior)
+
+    def per_member(joint: int) -> int:  # one member's weights, with a joint layer of this width
+        return (sum(i * o + o for i, o in zip(widths, widths[1:])) + ego_in * n.ego_hidden + n.ego_hidden
+                + (slots * widths[-1] + n.ego_hidden) * joint + joint + joint * (A + 1) + A + 1)
+
+    # f: weights, target, grad, Adam's 2 moments; plus the frozen prior
+    weights = 5 * per_member(n.joint_hidden)
+    if a.prior_scale > 0:
+        weights += per_member(n.prior_joint_hidden or n.joint_hidden)
     # per transition: observation and next observation, masks, action, reward, flags, slot index, member
     # mask bits, and (with a prior) the prior's [K, A] at s and s'
     transition = 2 * obs * 4 + 2 * A + 8 + 4 + 4 + 8 + max(8, K) + (2 * K * A * 4 if a.prior_scale > 0 else 0)
@@ -298,7 +306,7 @@ def memory_estimate(cfg: "Config") -> dict[str, float]:
     decisions = math.ceil(cfg.env.max_time * 4) + 8  # 4 decisions per second (evaluation.max_decisions)
     return {
         "training.replay_capacity": 2.0 * S * t.replay_capacity * transition,
-        "agent.num_members": 4.0 * S * K * per_member * copies,
+        "agent.num_members": 4.0 * S * K * weights,
         "agent.batch_size": 3.0 * S * K * a.batch_size * (transition + activations + 2 * obs * 4),
         "training.num_envs": 1.0 * S * t.num_envs * (t.steps_per_collect + 2) * (transition + 2048),
         "evaluation.num_episodes": 1.0 * e.num_episodes * (4096 + decisions * 64 + 4 * K * A * 4 + activations * K),

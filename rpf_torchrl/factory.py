@@ -30,6 +30,7 @@ def make_network(agent: AgentConfig, *, seed: int | None = None) -> EnsembleQNet
         slot_hidden=list(net.slot_hidden),
         ego_hidden=net.ego_hidden,
         joint_hidden=net.joint_hidden,
+        prior_joint_hidden=net.prior_joint_hidden,
         dueling=net.dueling,
         init=net.init,
     )

@@ -290,5 +290,10 @@ def test_a_checkpoint_from_before_an_added_key_resumes_only_at_the_old_behaviour
 
     with pytest.raises(ResumeError, match=r"before training.fused_adam existed.*resume it with training.fused_adam=False"):
         check_resume_config(old, {"training": {"total_steps": 10, "fused_adam": True}}, source="ckpt")
+    # the prior was f's architecture before agent.network.prior_joint_hidden
+    net = {"agent": {"network": {"joint_hidden": 64}}}
+    assert config_differences(net, {"agent": {"network": {"joint_hidden": 64, "prior_joint_hidden": None}}}) == []
+    assert config_differences(net, {"agent": {"network": {"joint_hidden": 64, "prior_joint_hidden": 64}}}) == [
+        "agent.network.prior_joint_hidden"]
     # a key that is not an added one is still a difference when absent
     assert config_differences(old, {"training": {"total_steps": 10, "num_envs": 1}}) == ["training.num_envs"]

@@ -98,6 +98,17 @@ def test_train_rejects_bad_config_before_building_anything(monkeypatch, tmp_path
         train_mod.train(compose(["agent.p_add=2"]), run_dir=tmp_path)
 
 
+def test_prior_joint_hidden_reaches_the_network_and_is_range_checked():
+    from rpf_torchrl.factory import make_network
+
+    cfg = to_config(compose(["agent.network.joint_hidden=128", "agent.network.prior_joint_hidden=64"]))
+    net = make_network(cfg.agent, seed=0)
+    assert net.f.joint_layer.weight.shape[-1] == 128 and net.prior.joint_layer.weight.shape[-1] == 64
+    assert to_config(compose()).agent.network.prior_joint_hidden is None  # the authors': f's architecture
+    with pytest.raises(ValueError, match=r"agent\.network\.prior_joint_hidden=0 is outside null or \[1, inf\)"):
+        to_config(compose(["agent.network.prior_joint_hidden=0"]))
+
+
 def test_every_yaml_key_has_a_comment():
     missing = []
     for path in CONF.rglob("*.yaml"):

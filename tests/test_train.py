@@ -47,8 +47,9 @@ def test_debug_run_finishes_and_writes_metrics(agent, tmp_path):
     assert (tmp_path / "logs").exists()  # the TorchRL CSV logger's folder
 
 
-def test_training_changes_the_networks_but_never_the_priors(tmp_path):
-    cfg = to_config(compose(TINY))
+@pytest.mark.parametrize("widths", [[], ["agent.network.joint_hidden=24", "agent.network.prior_joint_hidden=8"]])
+def test_training_changes_the_networks_but_never_the_priors(widths, tmp_path):
+    cfg = to_config(compose(TINY + widths))
     trainer = Trainer(cfg, tmp_path)
     before = {k: v.clone() for k, v in trainer.net.state_dict().items()}
     trainer.run()
@@ -58,6 +59,12 @@ def test_training_changes_the_networks_but_never_the_priors(tmp_path):
     assert buffers, "the RPF network must hold its priors as buffers"
     assert all(torch.equal(before[k], after[k]) for k in buffers)
     assert any(not torch.equal(before[k], after[k]) for k in params)
+    if widths:  # a prior of its own width, kept in the saved agent
+        from rpf_torchrl.evaluation import load_agent
+
+        net, _ = load_agent(tmp_path / "agent.pt")
+        assert net.f.joint_layer.weight.shape[-1] == 24 and net.prior.joint_layer.weight.shape[-1] == 8
+        assert all(torch.equal(v, after[k]) for k, v in net.state_dict().items())
 
 
 @pytest.mark.parametrize("before", [False, True])

@@ -20,5 +20,6 @@ network:
   slot_hidden: [32, 16]    # shared per-vehicle layers (the two 1-D convolutions: 32 then 16 filters)
   ego_hidden: 16           # ego dense layer
   joint_hidden: 64         # joint dense layer after concatenating ego and the 4 slots
+  prior_joint_hidden: null # the prior's joint dense layer; null = joint_hidden (the authors' code: one architecture)
   dueling: true            # dueling V + A head (mean advantage)
   init: keras              # weight init of f and the prior: keras (the authors' Keras 2.3.1 code, exactly), xavier_normal (untruncated, dense fans; the pre-round-3 default) or torch (nn.Linear's)

@@ -1,7 +1,8 @@
 """Ensemble Q-network with randomized prior functions (Hoel, Tram, Sjöberg 2020, Sect. II-B, III-E).
 
 Member ``k`` computes ``Q_k(s, ·) = f(s; θ_k) + β · p(s; θ̂_k)`` where ``f`` is trainable and ``p``
-(the *prior*) has the same architecture, is randomly initialised and then frozen. All ``K`` members
+(the *prior*) has the same architecture (or, with ``prior_joint_hidden``, another joint width), is
+randomly initialised and then frozen. All ``K`` members
 are evaluated together from stacked weights ``[K, in, out]`` with :func:`torch.baddbmm` — there is no
 Python loop over members.
 
@@ -462,6 +463,9 @@ class EnsembleQNetwork(nn.Module):
         slot_hidden: widths of the shared per-vehicle layers ((32, 16), the paper's two 1-D convs).
         ego_hidden: width of the ego dense layer (16).
         joint_hidden: width of the joint dense layer (64).
+        prior_joint_hidden: width of the prior's joint dense layer; ``None`` (the default, as the
+            authors' code builds it) is ``joint_hidden``. Another value changes the trainable network's
+            width and leaves the prior's (or the reverse); the outputs have the same shape either way.
         dueling: dueling head ``V + (A − mean_a A)`` (True).
         init: for ``f`` and the prior alike (see :class:`EnsembleLinear`):
 
@@ -513,6 +517,7 @@ class EnsembleQNetwork(nn.Module):
         slot_hidden: Sequence[int] = (32, 16),
         ego_hidden: int = 16,
         joint_hidden: int = 64,
+        prior_joint_hidden: int | None = None,
         dueling: bool = True,
         init: str = "keras",
         population_size: int = 1,
@@ -528,6 +533,11 @@ class EnsembleQNetwork(nn.Module):
         _check_positive_int("slot_dim", slot_dim)
         _check_positive_int("ego_hidden", ego_hidden)
         _check_positive_int("joint_hidden", joint_hidden)
+        if prior_joint_hidden is not None:
+            _check_positive_int("prior_joint_hidden", prior_joint_hidden)
+            if num_cells is not None:
+                raise ValueError("prior_joint_hidden is a width of the slot network's joint layer; a plain MLP "
+                                 "(num_cells=[...]) has none")
         if init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {init!r}")
         slot_hidden = tuple(slot_hidden)
@@ -558,6 +568,8 @@ class EnsembleQNetwork(nn.Module):
             self._arch = dict(n_actions=n_actions, ego_dim=ego_dim, n_slots=n_slots, slot_dim=slot_dim,
                               slot_hidden=slot_hidden, ego_hidden=ego_hidden, joint_hidden=joint_hidden,
                               dueling=self.dueling, init=init)
+            if prior_joint_hidden is not None:
+                self._arch["prior_joint_hidden"] = prior_joint_hidden
             trunk_cls = _EnsembleTrunk
         else:  # a plain ensemble MLP over any observation size
             if obs_dim is None:
@@ -570,9 +582,11 @@ class EnsembleQNetwork(nn.Module):
             self._arch = dict(n_actions=n_actions, obs_dim=obs_dim, num_cells=num_cells, dueling=self.dueling,
                               init=init)
             trunk_cls = _EnsembleMLPTrunk
-        trunk = {k: v for k, v in self._arch.items()}
+        trunk = {k: v for k, v in self._arch.items() if k != "prior_joint_hidden"}
+        prior_trunk = {**trunk, "joint_hidden": prior_joint_hidden} if prior_joint_hidden is not None else trunk
         self.f = trunk_cls(**trunk, num_members=self.total_members, frozen=False)
-        self.prior = trunk_cls(**trunk, num_members=self.total_members, frozen=True) if prior_scale > 0.0 else None
+        self.prior = (trunk_cls(**prior_trunk, num_members=self.total_members, frozen=True)
+                      if prior_scale > 0.0 else None)
         for t in (self.f, self.prior):
             if t is not None:
                 t.population_size = population_size

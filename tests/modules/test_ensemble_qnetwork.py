@@ -282,6 +282,33 @@ def test_non_dueling_head():
     torch.testing.assert_close(delta, torch.nn.functional.one_hot(torch.tensor(2), A).float().expand(3, -1))
 
 
+def test_prior_joint_hidden_sizes_the_prior_alone():
+    # None (the default) is the one-architecture network, draw for draw; another width changes the prior's
+    # joint layer and head only, f keeps the paper's, and the outputs keep their shapes
+    torch.manual_seed(3)
+    a = EnsembleQNetwork(num_members=3)
+    torch.manual_seed(3)
+    b = EnsembleQNetwork(num_members=3, prior_joint_hidden=None)
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    wide = EnsembleQNetwork(num_members=3, joint_hidden=128, prior_joint_hidden=64)
+    assert wide.f.joint_layer.weight.shape == (3, 80, 128) and wide.f.head.weight.shape == (3, 128, A + 1)
+    assert wide.prior.joint_layer.weight.shape == (3, 80, 64) and wide.prior.head.weight.shape == (3, 64, A + 1)
+    assert wide.prior.slot_layers[0].weight.shape == wide.f.slot_layers[0].weight.shape
+    x = _obs(5)
+    assert wide(x).shape == (5, 3, A) and wide.prior_values(x).shape == (5, 3, A)
+    q_KMA = wide(_obs(3, 4), member_aligned=True)
+    assert q_KMA.shape == (3, 4, A)
+    q_KMA.sum().backward()
+    assert all(p.grad is not None for p in wide.parameters())
+    # copies, members and populations keep the prior's width
+    pop = EnsembleQNetwork.stack([copy.deepcopy(wide), wide])
+    assert pop.prior.joint_layer.weight.shape == (6, 80, 64) and torch.equal(pop(torch.cat([x, x]))[5:], wide(x))
+    alone = pop.agent(1)
+    assert alone.prior.joint_layer.weight.shape == (3, 80, 64) and torch.equal(alone(x), wide(x))
+    with pytest.raises(ValueError, match="one architecture"):
+        EnsembleQNetwork.stack([wide, EnsembleQNetwork(num_members=3, joint_hidden=128)])
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
@@ -294,6 +321,8 @@ def test_non_dueling_head():
         (dict(slot_hidden=()), "slot_hidden"),
         (dict(ego_hidden=-1), "ego_hidden.*-1"),
         (dict(joint_hidden=0), "joint_hidden.*0"),
+        (dict(prior_joint_hidden=0), "prior_joint_hidden.*0"),
+        (dict(prior_joint_hidden=8, obs_dim=4, num_cells=[8]), "prior_joint_hidden.*plain MLP"),
         (dict(slot_dim=0), "slot_dim.*0"),
     ],
 )
