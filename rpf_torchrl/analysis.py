@@ -129,7 +129,9 @@ def value_calibration(files: Sequence[Path], *, episodes: int | None = None) -> 
     """Per agent file: the ensemble's mean Q of the chosen action at each fixed test episode's first decision
     against the discounted return the policy then got (:meth:`~rpf_torchrl.evaluation.Episodes.value_calibration`),
     the share of decisions valued above 1 (the largest return there is), Q along goal episodes k decisions before
-    the goal against γ^k (:meth:`~rpf_torchrl.evaluation.Episodes.values_before_goal`), and the test outcome rates."""
+    the goal against γ^k (:meth:`~rpf_torchrl.evaluation.Episodes.values_before_goal`), how far each member's own
+    best action's Q exceeds its Q of the played one (:meth:`~rpf_torchrl.evaluation.Episodes.member_gaps`), and the
+    test outcome rates."""
     rows = []
     for f in files:
         net, cfg = load_agent(f)
@@ -138,7 +140,7 @@ def value_calibration(files: Sequence[Path], *, episodes: int | None = None) -> 
         rows.append({"agent": run_label(f), "path": str(f), "step": int(read_agent_file(f)["step"]),
                      "episodes": int(e.goal.size), **{k: c[k] for k in ("q0_mean", "return0_mean", "share_q_above_1")},
                      "before_goal": e.values_before_goal(cfg.agent.gamma), "excess": e.value_excess(),
-                     **_rates(e)})
+                     "member_gaps": e.member_gaps(), **_rates(e)})
     return rows
 
 
@@ -151,6 +153,9 @@ def format_calibration(rows: list[dict[str, Any]]) -> str:
                 + f" of decisions (mean of those above 1 {r['excess']['mean_above_1']:.3f}, max {r['excess']['max']:.3f});"
                 f" standing {r['excess']['standing_share']:.2f} of decisions, {r['excess']['standing_above_1']:.2f} of"
                 f" them above 1 (moving {r['excess']['moving_above_1']:.2f})" if "excess" in r else "")
+             + ("; members' own best action not the played one in {disagree_share:.2f} of member-decisions, its Q "
+                "above theirs of the played one by {gap_mean:.4f} on average ({gap_where_disagree:.4f} where they "
+                "differ)".format(**r["member_gaps"]) if "member_gaps" in r else "")
              for r in rows]
     if len(rows) > 1:
         lines.append(f"mean over {len(rows)}: Q {np.mean([r['q0_mean'] for r in rows]):.3f}, return "

@@ -85,6 +85,11 @@ class Episodes:
     q_mean_TN: np.ndarray | None = None
     #: the reward of every decision's step; NaN after the episode ended; all-NaN if not recorded
     reward_TN: np.ndarray | None = None
+    #: mean over members of max_a Q_k(s, a) − Q_k(s, recommended), each member's own best action among the
+    #: available ones against the recommended one (0 where they agree); all-NaN if not recorded
+    member_gap_TN: np.ndarray | None = None
+    #: the share of members whose own best available action is not the recommended one; all-NaN if not recorded
+    member_disagree_TN: np.ndarray | None = None
 
     def __post_init__(self):
         if self.ego_gap_TN is None:
@@ -93,6 +98,10 @@ class Episodes:
             self.q_mean_TN = np.full(self.cv_TN.shape, np.nan)
         if self.reward_TN is None:
             self.reward_TN = np.full(self.cv_TN.shape, np.nan)
+        if self.member_gap_TN is None:
+            self.member_gap_TN = np.full(self.cv_TN.shape, np.nan)
+        if self.member_disagree_TN is None:
+            self.member_disagree_TN = np.full(self.cv_TN.shape, np.nan)
 
     def value_calibration(self, gamma: float) -> dict[str, float]:
         """The ensemble's mean Q of the recommended action at each episode's first decision against the
@@ -133,6 +142,21 @@ class Episodes:
             "standing_above_1": share(q[standing] > 1.0),
             "moving_above_1": share(q[~standing] > 1.0),
         }
+
+    def member_gaps(self) -> dict[str, float]:
+        """How far each member's own greedy value exceeds its value of the action the ensemble plays, over all
+        decisions: the mean over decisions and members of ``max_a Q_k(s, a) − Q_k(s, recommended)``
+        (``gap_mean``), the share of member-decisions whose own best action is another one (``disagree_share``)
+        and the mean gap among those (``gap_where_disagree``: the gap is 0 where a member agrees). Member k's
+        Double DQN target at s' evaluates k's own best action; in training one member acts per episode, so that
+        action is played, and its value corrected, only where it is the actor's too — a positive gap is what
+        k's backups add beyond the value of the actions that get played. 0 and 0 for a single network."""
+        alive = ~np.isnan(self.cv_TN)
+        gap, dis = self.member_gap_TN[alive], self.member_disagree_TN[alive]
+        if not gap.size or np.isnan(gap).all():
+            return {"gap_mean": float("nan"), "disagree_share": float("nan"), "gap_where_disagree": float("nan")}
+        g, d = float(gap.mean()), float(dis.mean())
+        return {"gap_mean": g, "disagree_share": d, "gap_where_disagree": g / d if d > 0 else 0.0}
 
     def values_before_goal(self, gamma: float, ks: Sequence[int] = (0, 1, 5, 10, 20)) -> dict[int, dict[str, float]]:
         """Along the episodes that reached the goal: the mean over those episodes of the ensemble's mean Q of the
@@ -307,6 +331,7 @@ class TestSet:
         timeout = torch.zeros(n, dtype=torch.bool)
         length = torch.zeros(n, dtype=torch.long)
         cvs, fallbacks, actions, ego_speeds, ego_gaps, q_means, rewards = [], [], [], [], [], [], []
+        member_gaps, member_disagree = [], []
         speed_index = OBS_FEATURES.index("v_e")
         edge_index = [i for i, name in enumerate(OBS_FEATURES) if name.startswith("ps_e_")]
         cleared = env_cfg.lane_width + env_cfg.vehicle_length  # bumper this far past the near edge: rear out
@@ -323,6 +348,14 @@ class TestSet:
                     mean_NA = td["action_value"].mean(-2)  # the recommended action: mean-greedy among available
                     recommended = _masked_argmax(mean_NA, td["action_mask"][..., : mean_NA.shape[-1]])
                     q_means.append(torch.where(alive, mean_NA.gather(-1, recommended.unsqueeze(-1)).squeeze(-1), torch.nan))
+                    # each member's own best available action against the recommended one (Episodes.member_gaps)
+                    q_NKA = td["action_value"]
+                    allowed_NKA = td["action_mask"][..., : q_NKA.shape[-1]].unsqueeze(-2).expand_as(q_NKA)
+                    own_NK = _masked_argmax(q_NKA, allowed_NKA)
+                    rec_NK = recommended.unsqueeze(-1).expand_as(own_NK)
+                    gap_NK = (q_NKA.gather(-1, own_NK.unsqueeze(-1)) - q_NKA.gather(-1, rec_NK.unsqueeze(-1))).squeeze(-1)
+                    member_gaps.append(torch.where(alive, gap_NK.mean(-1), torch.nan))
+                    member_disagree.append(torch.where(alive, (own_NK != rec_NK).float().mean(-1), torch.nan))
                     fallbacks.append(td["fallback_used"] & alive)
                     actions.append(torch.where(alive, td["action"], -1))
                     ego_speed = td["observation"][..., speed_index] * env_cfg.obs_speed_scale
@@ -363,6 +396,8 @@ class TestSet:
             ego_gap_TN=torch.stack(ego_gaps).float().numpy(),
             q_mean_TN=torch.stack(q_means).float().numpy(),
             reward_TN=torch.stack(rewards).float().numpy(),
+            member_gap_TN=torch.stack(member_gaps).float().numpy(),
+            member_disagree_TN=torch.stack(member_disagree).float().numpy(),
         )
 
     def evaluate(self, net: EnsembleQNetwork, *, cv_safe: float = math.inf,

@@ -125,6 +125,37 @@ def test_values_before_goal_read_q_k_decisions_before_each_goal():
     assert v[5]["n"] == 0 and math.isnan(v[5]["q_mean"])
 
 
+def test_member_gaps_record_each_members_own_best_against_the_recommended_action():
+    from rpf_torchrl.modules import make_gated_actor
+
+    env_cfg, eval_cfg = IntersectionConfig(), EvaluationConfig(num_episodes=6)
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(num_members=4)
+    eps = TestSet(env_cfg, eval_cfg).run(net)
+    with torch.no_grad():
+        td = make_gated_actor(net, cv_safe=math.inf)(IntersectionEnv(env_cfg, batch_size=[6], seed=eval_cfg.seed).reset())
+    q_NKA, mask = td["action_value"], td["action_mask"][..., :6]
+    own = q_NKA.masked_fill(~mask.unsqueeze(1), -math.inf).max(-1)
+    played = q_NKA.gather(-1, td["action"].view(6, 1, 1).expand(6, 4, 1)).squeeze(-1)  # no fallback: recommended
+    np.testing.assert_allclose(eps.member_gap_TN[0], (own.values - played).mean(1).numpy(), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(eps.member_disagree_TN[0], (own.indices != td["action"][:, None]).float().mean(1).numpy())
+    assert np.array_equal(np.isnan(eps.member_gap_TN), np.isnan(eps.cv_TN))
+    alive = ~np.isnan(eps.cv_TN)
+    assert (eps.member_gap_TN[alive] >= 0).all() and eps.member_disagree_TN[alive].max() > 0  # an untrained ensemble
+    g = eps.member_gaps()
+    assert g["gap_mean"] == pytest.approx(eps.member_gap_TN[alive].mean()) and g["gap_mean"] > 0
+    assert g["gap_where_disagree"] == pytest.approx(g["gap_mean"] / g["disagree_share"])
+    # a single network plays its own best action: no gap, no disagreement
+    one = TestSet(env_cfg, eval_cfg).run(EnsembleQNetwork(num_members=1, prior_scale=0.0))
+    assert one.member_gaps() == {"gap_mean": 0.0, "disagree_share": 0.0, "gap_where_disagree": 0.0}
+    # the aggregation, on two decisions of one episode; records made without the arrays give NaN
+    two = _episodes([[0.1], [0.2]], [[5.0], [5.0]])
+    assert all(math.isnan(v) for v in two.member_gaps().values())
+    two.member_gap_TN, two.member_disagree_TN = np.array([[0.02], [0.0]]), np.array([[0.5], [0.0]])
+    assert two.member_gaps() == {"gap_mean": pytest.approx(0.01), "disagree_share": pytest.approx(0.25),
+                                 "gap_where_disagree": pytest.approx(0.04)}
+
+
 def test_value_excess_measures_how_far_values_exceed_1_standing_and_moving():
     nan = math.nan
     # 5 decisions: Q 1.1 standing, 0.9 standing, 1.01 moving, 0.5 moving, 1.3 moving; then the episode ended
