@@ -16,14 +16,18 @@ RUNS = {  # name: (folder, what differs from the check)
     "torch_init": (HERE / "torch_init", "agent.network.init=torch (nn.Linear's init; the round-2 ablation's)"),
     "position@700k": (HERE / "position_fork700k", "agent.bootstrap_masks=position (the authors' bootstrap memory), "
                       "forked from the check at 700k (training.fork_from; the same run before)"),
+    "f_joint128": (HERE / "f_joint128", "agent.network.joint_hidden=128 agent.network.prior_joint_hidden=64 (the "
+                   "trainable network's joint layer twice as wide, the prior the paper's)"),
+    "DQN (check)": (HERE.parent / "keras_check", "the check's Double DQN baseline (agent=dqn), for comparison"),
 }
+AGENT = {"DQN (check)": "dqn"}  # the runs that are not RPF
 SEEDS = (0, 1, 2)
 
 
-def load(folder):
+def load(folder, agent="rpf"):
     out = {}
     for s in SEEDS:
-        m = folder / f"rpf_seed{s}" / "metrics.csv"
+        m = folder / f"{agent}_seed{s}" / "metrics.csv"
         if m.exists():
             with open(m) as f:
                 out[s] = {int(r["step"]): {k: float(v) for k, v in r.items() if k != "step"} for r in csv.DictReader(f)}
@@ -47,7 +51,7 @@ def cell(per_seed, step):
 
 
 def verdict(per_seed):
-    last = min(max(v) for v in per_seed.values())
+    last = min(1_000_000, min(max(v) for v in per_seed.values()))  # the check is judged at 1M
     late = {s: [per_seed[s][k]["eval/timeout_rate"] for k in per_seed[s] if 500_000 <= k <= last] for s in per_seed}
     ok_to = all(max(v) <= 0.05 and sum(v) / len(v) <= 0.02 for v in late.values() if v)
     ok_above = all(per_seed[s][last]["eval/share_q_above_1"] <= 0.10 for s in per_seed)
@@ -57,7 +61,7 @@ def verdict(per_seed):
 
 
 def main():
-    data = {name: load(folder) for name, (folder, _) in RUNS.items()}
+    data = {name: load(folder, AGENT.get(name, "rpf")) for name, (folder, _) in RUNS.items()}
     data = {k: v for k, v in data.items() if len(v) == len(SEEDS)}
     steps = sorted({k for v in data.values() for s in v.values() for k in s if k >= 200_000})
     lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
