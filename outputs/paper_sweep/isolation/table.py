@@ -16,6 +16,7 @@ RUNS = {  # name: (folder, what differs from the check)
     "torch_init": (HERE / "torch_init", "agent.network.init=torch (nn.Linear's init; the round-2 ablation's)"),
     "position@700k": (HERE / "position_fork700k", "agent.bootstrap_masks=position (the authors' bootstrap memory), "
                       "forked from the check at 700k (training.fork_from; the same run before)"),
+    "terminal": (HERE / "terminal", "training.timeouts=terminal (the authors' later intersection code's time-outs)"),
     "f_joint128": (HERE / "f_joint128", "agent.network.joint_hidden=128 agent.network.prior_joint_hidden=64 (the "
                    "trainable network's joint layer twice as wide, the prior the paper's)"),
     "DQN (check)": (HERE.parent / "keras_check", "the check's Double DQN baseline (agent=dqn), for comparison"),
