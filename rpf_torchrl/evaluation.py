@@ -150,7 +150,7 @@ class Episodes:
         and the mean gap among those (``gap_where_disagree``: the gap is 0 where a member agrees). Member k's
         Double DQN target at s' evaluates k's own best action; in training one member acts per episode, so that
         action is played, and its value corrected, only where it is the actor's too — a positive gap is what
-        k's backups add beyond the value of the actions that get played. 0 and 0 for a single network."""
+        k's backups add beyond the value of the actions that get played. All three are 0 for a single network."""
         alive = ~np.isnan(self.cv_TN)
         gap, dis = self.member_gap_TN[alive], self.member_disagree_TN[alive]
         if not gap.size or np.isnan(gap).all():
