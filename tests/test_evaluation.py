@@ -75,15 +75,21 @@ def test_test_set_records_the_ego_gap_to_the_crossing():
     assert gaps.min() >= -(env_cfg.lane_width + env_cfg.vehicle_length)  # cleared crossings are left out
 
 
-def test_test_set_records_the_recommended_actions_mean_q_and_the_tail_splits_cv():
+def _test_set_and_first_decision(num_members):
+    """An untrained ensemble's 6 test episodes and its actor's output at their first decision."""
     from rpf_torchrl.modules import make_gated_actor
 
     env_cfg, eval_cfg = IntersectionConfig(), EvaluationConfig(num_episodes=6)
     torch.manual_seed(0)
-    net = EnsembleQNetwork(num_members=3)
+    net = EnsembleQNetwork(num_members=num_members)
     eps = TestSet(env_cfg, eval_cfg).run(net)
     with torch.no_grad():
         td = make_gated_actor(net, cv_safe=math.inf)(IntersectionEnv(env_cfg, batch_size=[6], seed=eval_cfg.seed).reset())
+    return eps, td
+
+
+def test_test_set_records_the_recommended_actions_mean_q_and_the_tail_splits_cv():
+    eps, td = _test_set_and_first_decision(3)
     q_KA = td["action_value"]  # [6, K, A]
     mean = q_KA.mean(1).gather(1, td["action"].unsqueeze(1)).squeeze(1)  # no fallback: the action is the recommended
     np.testing.assert_allclose(eps.q_mean_TN[0], mean.numpy(), rtol=1e-6)
@@ -126,14 +132,8 @@ def test_values_before_goal_read_q_k_decisions_before_each_goal():
 
 
 def test_member_gaps_record_each_members_own_best_against_the_recommended_action():
-    from rpf_torchrl.modules import make_gated_actor
-
     env_cfg, eval_cfg = IntersectionConfig(), EvaluationConfig(num_episodes=6)
-    torch.manual_seed(0)
-    net = EnsembleQNetwork(num_members=4)
-    eps = TestSet(env_cfg, eval_cfg).run(net)
-    with torch.no_grad():
-        td = make_gated_actor(net, cv_safe=math.inf)(IntersectionEnv(env_cfg, batch_size=[6], seed=eval_cfg.seed).reset())
+    eps, td = _test_set_and_first_decision(4)
     q_NKA, mask = td["action_value"], td["action_mask"][..., :6]
     own = q_NKA.masked_fill(~mask.unsqueeze(1), -math.inf).max(-1)
     played = q_NKA.gather(-1, td["action"].view(6, 1, 1).expand(6, 4, 1)).squeeze(-1)  # no fallback: recommended
