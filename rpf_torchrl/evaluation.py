@@ -345,13 +345,13 @@ class TestSet:
                     if action_hook is not None:
                         td["action"] = action_hook(td)
                     cvs.append(torch.where(alive, td["action_cv"], torch.nan))
-                    mean_NA = td["action_value"].mean(-2)  # the recommended action: mean-greedy among available
-                    recommended = _masked_argmax(mean_NA, td["action_mask"][..., : mean_NA.shape[-1]])
+                    q_NKA = td["action_value"]
+                    mean_NA = q_NKA.mean(-2)  # the recommended action: mean-greedy among available
+                    allowed_NA = td["action_mask"][..., : mean_NA.shape[-1]]
+                    recommended = _masked_argmax(mean_NA, allowed_NA)
                     q_means.append(torch.where(alive, mean_NA.gather(-1, recommended.unsqueeze(-1)).squeeze(-1), torch.nan))
                     # each member's own best available action against the recommended one (Episodes.member_gaps)
-                    q_NKA = td["action_value"]
-                    allowed_NKA = td["action_mask"][..., : q_NKA.shape[-1]].unsqueeze(-2).expand_as(q_NKA)
-                    own_NK = _masked_argmax(q_NKA, allowed_NKA)
+                    own_NK = _masked_argmax(q_NKA, allowed_NA.unsqueeze(-2).expand_as(q_NKA))
                     rec_NK = recommended.unsqueeze(-1).expand_as(own_NK)
                     gap_NK = (q_NKA.gather(-1, own_NK.unsqueeze(-1)) - q_NKA.gather(-1, rec_NK.unsqueeze(-1))).squeeze(-1)
                     member_gaps.append(torch.where(alive, gap_NK.mean(-1), torch.nan))
