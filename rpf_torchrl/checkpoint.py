@@ -71,6 +71,7 @@ ADDED_KEYS = {
     "training.fused_adam": False,  # checkpoints before the option were written by the single-tensor Adam
     "agent.bootstrap_masks": "transition",  # a mask per transition, as before the option
     "agent.network.prior_joint_hidden": None,  # the prior was always f's architecture before the option
+    "agent.target_action": "member",  # each member's own Double DQN action, as before the option
 }
 
 

@@ -33,6 +33,7 @@ AGENTS = ("rpf", "dqn")
 INITS = ("keras", "torch", "xavier_normal")  # rpf_torchrl.modules.ensemble.INITS (checked equal in the tests)
 EXPLORATIONS = ("thompson", "egreedy")
 MASK_MODES = ("transition", "position")  # rpf_torchrl.data.bootstrap.MASK_MODES (tested equal)
+TARGET_ACTIONS = ("member", "ensemble")  # rpf_torchrl.objectives.ensemble_dqn.TARGET_ACTIONS (tested equal)
 TIMEOUTS = ("drop", "bootstrap", "keras_rl", "terminal")  # what the replay memory keeps of a timed-out episode's end
 LOGGERS = ("csv", "tensorboard", "none")
 
@@ -83,6 +84,9 @@ class AgentConfig:
     batch_size: int = 32
     huber_delta: float = 10.0
     double_dqn: bool = True
+    #: who picks the Double DQN action at s' that member k's target evaluates: "member" (k's own online
+    #: network, the paper III-G) or "ensemble" (the argmax of the members' mean online Q; an option)
+    target_action: str = "member"
     target_update_interval: int = 20_000
     cv_safe: float = 0.2
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -101,6 +105,10 @@ class AgentConfig:
         _check(self.lr > 0, "agent.lr", self.lr, "(0, inf)")
         _check(self.batch_size >= 1, "agent.batch_size", self.batch_size, "[1, inf)")
         _check(self.huber_delta > 0, "agent.huber_delta", self.huber_delta, "(0, inf)")
+        _check(self.target_action in TARGET_ACTIONS, "agent.target_action", self.target_action, f"{TARGET_ACTIONS}")
+        if self.target_action == "ensemble" and not self.double_dqn:
+            raise ValueError("agent.target_action='ensemble' picks the Double DQN action at s': it needs "
+                             "agent.double_dqn=true")
         _check(self.target_update_interval >= 1, "agent.target_update_interval",
                self.target_update_interval, "[1, inf)")
         _check(self.cv_safe > 0, "agent.cv_safe", self.cv_safe, "(0, inf]")

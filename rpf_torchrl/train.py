@@ -165,6 +165,8 @@ def make_learner(net: EnsembleQNetwork, agent: AgentConfig, *, fused_adam: bool 
         target_update_interval=agent.target_update_interval,
         lr=agent.lr,
         fused_adam=fused_adam,
+        target_action=agent.target_action,
+        num_members=agent.num_members,
     )
     return loss, updater, optim
 
@@ -740,9 +742,12 @@ class Trainer:
         return links, timeout.squeeze(-1)
 
     def _sample(self) -> TensorDict:
-        """One member-aligned batch ``[S K, M]``: each seed's ``[K, M]`` from its own buffer."""
+        """One member-aligned batch ``[S K, M]``: each seed's ``[K, M]`` from its own buffer (with
+        ``agent.target_action="ensemble"``, also the mean of the seed's stored priors at s')."""
         batch = self.replay.sample()
         if self.net.prior is not None:
+            if self.cfg.agent.target_action == "ensemble":  # the seed's members' mean prior at s'
+                batch.set(("next", "ensemble_prior_value"), batch.get(PRIOR_KEYS[1]).mean(2))
             for key in PRIOR_KEYS:
                 batch.set(key, own_member(batch.get(key), self.cfg.agent.num_members))
         return batch

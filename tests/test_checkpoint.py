@@ -295,5 +295,9 @@ def test_a_checkpoint_from_before_an_added_key_resumes_only_at_the_old_behaviour
     assert config_differences(net, {"agent": {"network": {"joint_hidden": 64, "prior_joint_hidden": None}}}) == []
     assert config_differences(net, {"agent": {"network": {"joint_hidden": 64, "prior_joint_hidden": 64}}}) == [
         "agent.network.prior_joint_hidden"]
+    # every member picked its own Double DQN action before agent.target_action
+    agent = {"agent": {"gamma": 0.99}}
+    assert config_differences(agent, {"agent": {"gamma": 0.99, "target_action": "member"}}) == []
+    assert config_differences(agent, {"agent": {"gamma": 0.99, "target_action": "ensemble"}}) == ["agent.target_action"]
     # a key that is not an added one is still a difference when absent
     assert config_differences(old, {"training": {"total_steps": 10, "num_envs": 1}}) == ["training.num_envs"]

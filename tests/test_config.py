@@ -109,6 +109,23 @@ def test_prior_joint_hidden_reaches_the_network_and_is_range_checked():
         to_config(compose(["agent.network.prior_joint_hidden=0"]))
 
 
+def test_target_action_reaches_the_loss_and_is_checked():
+    from rpf_torchrl import config
+    from rpf_torchrl.objectives.ensemble_dqn import TARGET_ACTIONS
+    from rpf_torchrl.train import make_learner
+    from rpf_torchrl.factory import make_network
+
+    assert config.TARGET_ACTIONS == TARGET_ACTIONS
+    assert to_config(compose()).agent.target_action == "member"  # the paper's per-member Double DQN
+    cfg = to_config(compose(["agent.target_action=ensemble"]))
+    loss, _, _ = make_learner(make_network(cfg.agent, seed=0), cfg.agent, fused_adam=False)
+    assert loss.target_action == "ensemble" and loss.num_members == cfg.agent.num_members
+    with pytest.raises(ValueError, match=r"agent\.target_action='mean' is outside \('member', 'ensemble'\)"):
+        to_config(compose(["agent.target_action=mean"]))
+    with pytest.raises(ValueError, match=r"agent\.target_action='ensemble'.*needs agent\.double_dqn=true"):
+        to_config(compose(["agent.target_action=ensemble", "agent.double_dqn=false"]))
+
+
 def test_every_yaml_key_has_a_comment():
     missing = []
     for path in CONF.rglob("*.yaml"):

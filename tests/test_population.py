@@ -22,9 +22,11 @@ def _net(run):
     return torch.load(run / "agent.pt", weights_only=False)["net"]
 
 
-@pytest.mark.parametrize("agent", ["rpf", "dqn"])
+@pytest.mark.parametrize("agent", ["rpf", "dqn", "rpf-ensemble_target"])
 def test_each_seed_of_a_population_is_bitwise_the_seed_trained_alone(agent, tmp_path):
-    base = TINY + [f"agent={agent}"]
+    # rpf-ensemble_target: each seed's target averages its own members only (agent.target_action=ensemble)
+    agent, *option = agent.split("-")
+    base = TINY + [f"agent={agent}"] + (["agent.target_action=ensemble"] if option else [])
     # 4 seeds x 2 environments: the simulator steps 8 rows together, enough for torch's vectorised kernels
     # (a batch-size-dependent torch.pow in the IDM made seeds differ in the last bit here, issue 14 session)
     finals = train(compose(base + ["training.seeds=[3,1,4,0]"]), run_dir=tmp_path / "pop")
@@ -98,12 +100,13 @@ def test_population_refuses_a_partial_set_of_checkpoints(tmp_path):
         train(compose(base), run_dir=tmp_path)
 
 
-def test_no_update_runs_the_prior_network(tmp_path, monkeypatch):
+@pytest.mark.parametrize("target_action", ["member", "ensemble"])
+def test_no_update_runs_the_prior_network(target_action, tmp_path, monkeypatch):
     # the prior's values come from the replay memory (stored at insertion): no trunk call of the loss
-    # ever gets the prior's weights
+    # ever gets the prior's weights (with the ensemble's target action, its mean prior at s' too)
     from rpf_torchrl.modules.ensemble import _EnsembleTrunk
 
-    cfg = to_config(compose(TINY + ["training.total_steps=200"]))
+    cfg = to_config(compose(TINY + ["training.total_steps=200", f"agent.target_action={target_action}"]))
     trainer = Trainer(cfg, tmp_path)
     prior_ids = {id(w) for w in trainer.loss._fast_weights()[3]}
     real, calls = _EnsembleTrunk.functional, []
@@ -121,11 +124,18 @@ def test_no_update_runs_the_prior_network(tmp_path, monkeypatch):
     # the stored value is the row's own member's prior at the sampled state
     p = trainer.net.prior_values(batch["observation"].reshape(-1, 27)).view(K, M, K, A)
     torch.testing.assert_close(batch["prior_value"], own_member(p, K), rtol=0, atol=1e-6)
+    stored_keys = ["prior_value", ("next", "prior_value")]
+    if target_action == "ensemble":  # the mean of the members' priors at the row's s'
+        p_next = trainer.net.prior_values(batch["next", "observation"].reshape(-1, 27)).view(K, M, K, A)
+        torch.testing.assert_close(batch["next", "ensemble_prior_value"], p_next.mean(2), rtol=0, atol=1e-6)
+        stored_keys.append(("next", "ensemble_prior_value"))
+    else:
+        assert ("next", "ensemble_prior_value") not in batch.keys(True)
     monkeypatch.undo()
     # and the loss computes the same as with the prior network run in the update
     with torch.no_grad():
         stored = trainer.loss(batch)["loss"]
-        rerun = trainer.loss(batch.exclude("prior_value", ("next", "prior_value")))["loss"]
+        rerun = trainer.loss(batch.exclude(*stored_keys))["loss"]
     torch.testing.assert_close(stored, rerun, rtol=1e-5, atol=1e-6)
 
 

@@ -17,6 +17,7 @@ lr: 5.0e-4                 # Adam learning rate
 batch_size: 32             # minibatch
 huber_delta: 10.0          # Huber loss threshold delta
 double_dqn: true           # Double DQN target
+target_action: member      # the Double DQN action at s': member (the paper); ensemble = the same with one member
 target_update_interval: 20000  # hard target update every N updates
 cv_safe: .inf              # no confidence criterion: a single network has no spread
 network:

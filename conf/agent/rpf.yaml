@@ -14,6 +14,7 @@ lr: 5.0e-4                 # Adam learning rate
 batch_size: 32             # minibatch per member
 huber_delta: 10.0          # Huber loss threshold delta
 double_dqn: true           # Double DQN target (online argmax, target evaluation)
+target_action: member      # who picks the Double DQN action at s': member (its own online net, the paper) or ensemble (the members' mean online Q)
 target_update_interval: 20000  # hard target update every N updates
 cv_safe: 0.2               # confidence threshold c_v^safe of the gated evaluation policy
 network:

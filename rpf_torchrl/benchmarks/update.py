@@ -7,6 +7,9 @@ target-updater step):
                   frozen prior's values read from the batch (stored at insertion: the training default);
 * ``prior run K`` the same update running the prior network on the sampled states instead (peer of
                   ``batched K``; its batch gathers the stored priors too, which it does not use);
+* ``ensemble target K``  the same update with ``target_action="ensemble"`` (every member's online f on
+                  every member's s', the mean prior at s' from the stored priors; peer of ``batched K``,
+                  information: what the option costs);
 * ``loop K×1``    the same work as a Python loop over K separate K=1 networks, each with its own
                   loss and optimiser (peer of ``batched K``; target: batched ≥ 4× faster);
 * ``single K=1``  one K=1 update (peer of ``batched K``; target: ``batched K`` ≤ 2× it);
@@ -104,14 +107,19 @@ class _Agent:
         interval: int,
         prior_scale: float = 1.0,
         stored_prior: bool = False,
+        target_action: str = "member",
     ) -> None:
         self.net = EnsembleQNetwork(num_members=num_members, prior_scale=prior_scale)
-        self.loss, self.updater, self.optim = make_loss_and_updater(self.net, lr=lr, target_update_interval=interval)
+        self.loss, self.updater, self.optim = make_loss_and_updater(self.net, lr=lr, target_update_interval=interval,
+                                                                    target_action=target_action)
         self.rb = rb
         self.stored_prior = stored_prior
+        self.ensemble = target_action == "ensemble"
 
     def update(self) -> None:
         batch = self.rb.sample()
+        if self.ensemble and self.stored_prior:  # what Trainer._sample adds
+            batch.set(("next", "ensemble_prior_value"), batch.get(PRIOR_KEYS[1]).mean(2))
         for key in PRIOR_KEYS:
             value = batch.pop(key, None)
             if self.stored_prior:
@@ -183,6 +191,7 @@ def run(
     interval = 20_000
     batched = _Agent(K, big, lr=5e-4, interval=interval, stored_prior=True)
     prior_run = _Agent(K, big, lr=5e-4, interval=interval)
+    ensemble = _Agent(K, big, lr=5e-4, interval=interval, stored_prior=True, target_action="ensemble")
     # sample only what the loss reads (everything stays stored)
     big.sample_keys = list(batched.loss.in_keys) + list(PRIOR_KEYS)
     small.sample_keys = list(batched.loss.in_keys)
@@ -201,6 +210,7 @@ def run(
     figures: dict[str, Callable[[], object]] = {
         f"batched K={K}": batched.update,
         f"prior run K={K}": prior_run.update,
+        f"ensemble target K={K}": ensemble.update,
         f"loop {K}×(K=1)": loop_update,
         "single K=1": single.update,
         f"sample [{K},{M}] from {len(big):,}": big.sample,
@@ -218,7 +228,7 @@ def run(
     stats = {name: {"median_s": statistics.median(v), "min_s": min(v)} for name, v in times.items()}
 
     names = list(figures)
-    b, ag, lp, s1, smp, dqn_s, sub, flushed = (stats[n]["median_s"] for n in names)
+    b, ag, ens, lp, s1, smp, dqn_s, sub, flushed = (stats[n]["median_s"] for n in names)
 
     def verdict(target: str, ok: bool) -> str:
         return f"target {target}: " + ("ok" if ok else "MISSED")
@@ -226,12 +236,13 @@ def run(
     rows = [
         (names[0], stats[names[0]], "", ""),
         (names[1], stats[names[1]], f"stored prior is {ag / b:.2f}× faster", "(information)"),
-        (names[2], stats[names[2]], f"batched is {lp / b:.1f}× faster", verdict("≥ 4×", lp / b >= 4)),
-        (names[3], stats[names[3]], f"batched costs {b / s1:.2f}× it", verdict("≤ 2×", b / s1 <= 2)),
-        (names[4], stats[names[4]], f"{100 * smp / b:.1f}% of a batched update", verdict("< 10%", smp / b < 0.10)),
-        (names[5], stats[names[5]], f"batched costs {b / dqn_s:.2f}× it", "(information)"),
-        (names[6], stats[names[6]], "", ""),
-        (names[7], stats[names[7]], f"flushing is {sub / flushed:.1f}× faster", "(information; the trainer flushes)"),
+        (names[2], stats[names[2]], f"costs {ens / b:.2f}× batched", "(information)"),
+        (names[3], stats[names[3]], f"batched is {lp / b:.1f}× faster", verdict("≥ 4×", lp / b >= 4)),
+        (names[4], stats[names[4]], f"batched costs {b / s1:.2f}× it", verdict("≤ 2×", b / s1 <= 2)),
+        (names[5], stats[names[5]], f"{100 * smp / b:.1f}% of a batched update", verdict("< 10%", smp / b < 0.10)),
+        (names[6], stats[names[6]], f"batched costs {b / dqn_s:.2f}× it", "(information)"),
+        (names[7], stats[names[7]], "", ""),
+        (names[8], stats[names[8]], f"flushing is {sub / flushed:.1f}× faster", "(information; the trainer flushes)"),
     ]
     print(
         f"update benchmark: K={K}, M={M}, torch {torch.__version__}, threads={torch.get_num_threads()}, "

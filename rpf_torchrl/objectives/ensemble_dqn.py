@@ -15,6 +15,12 @@ Eq. 5), γ = 0.99, δ = 10 (Table II) and the target network ``θ⁻`` is a hard
 :class:`torchrl.objectives.HardUpdate`. Summing the per-member means gives each member exactly the
 gradient of its own loss ``L(θ_k)`` (Eq. 5): the members share no weights, so Adam on the sum is ``K``
 independent Adam updates (Adam is per-coordinate), done in one batched computation.
+
+``target_action="ensemble"`` (an option, not the paper's) replaces the first line by the argmax of the
+ensemble's mean online value, ``a^*_{k,m} = \\arg\\max_a \\frac{1}{K} \\sum_j Q_j(s'_{k,m}, a; \\theta_j)``,
+still evaluated by member ``k``'s target network: every member backs up the action the ensemble
+recommends at ``s'`` rather than its own best one (which, with one member acting per episode, is often
+never played and so never corrected).
 """
 
 from __future__ import annotations
@@ -32,7 +38,11 @@ from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
 
-__all__ = ["EnsembleDQNLoss", "make_ensemble_dqn_loss", "make_loss_and_updater", "make_optimizer"]
+__all__ = ["EnsembleDQNLoss", "make_ensemble_dqn_loss", "make_loss_and_updater", "make_optimizer", "TARGET_ACTIONS"]
+
+#: who picks the action at s' that member k's target network evaluates (Double DQN): member k's own
+#: online network (the paper, III-G) or the ensemble's mean online value (an option)
+TARGET_ACTIONS = ("member", "ensemble")
 
 
 def _check_member_aligned_batch(tensordict: TensorDictBase) -> None:
@@ -73,6 +83,14 @@ class EnsembleDQNLoss(LossModule):
         use_action_mask (bool): restrict the argmax at ``s'`` to ``("next", action_mask)``
             (default True; the key must then be present). If a row has no available action the
             argmax runs over all actions (only expected at terminal ``s'``, which is not bootstrapped).
+        target_action (str): who picks ``a*`` at ``s'`` for member ``k``'s target (Double DQN only):
+            ``"member"`` (default, the paper: member ``k``'s online network) or ``"ensemble"`` (the
+            argmax of the mean over the ensemble's members of their online ``Q`` at ``s'``; every member
+            is run on every row's ``s'``, ``K×`` the rows of that forward pass).
+        num_members (int, optional): members per ensemble for ``target_action="ensemble"``: the batch's
+            ``K`` rows are consecutive groups of this many (a population of ``S`` stacked ensembles has
+            ``S·num_members`` rows and each group averages only its own members). ``None``: one ensemble
+            of all rows.
 
     Keys read (defaults; remap with :meth:`set_keys`), input batch ``[K, M]``:
         * the value network's in-keys (``observation`` ``[K, M, 27]``) and the same under ``"next"``;
@@ -82,6 +100,9 @@ class EnsembleDQNLoss(LossModule):
           ``[K, M, 1]`` bool (only ``terminated`` stops bootstrapping; ``truncated`` is ignored);
         * optional, ``prior_value`` and ``("next", "prior_value")`` ``[K, M, A]``: the frozen prior of
           member k at s and s' (stored at insertion; then no prior network runs in the update).
+        * optional, with ``target_action="ensemble"``, ``("next", "ensemble_prior_value")`` ``[K, M, A]``:
+          the mean over the row's ensemble of the members' priors at s' (e.g. the mean of the stored
+          ``[K, A]`` priors); without it the priors are run on every row's s'.
 
     Keys written: none in the input. Output TensorDict (batch ``[]``):
         * ``loss`` ``[]`` — Σ_k mean_m Huber_δ; the only entry with a graph;
@@ -126,6 +147,8 @@ class EnsembleDQNLoss(LossModule):
             prior_value: the frozen prior ``p(s; θ̂_k)`` of the row's member, ``[K, M, A]``, read at the
                 root and under ``"next"`` if present (stored at insertion): the loss then runs no prior
                 network. Default ``"prior_value"``.
+            ensemble_prior_value: the ensemble's mean prior at ``s'``, ``[K, M, A]``, read under
+                ``"next"`` if present with ``target_action="ensemble"``. Default ``"ensemble_prior_value"``.
         """
 
         advantage: NestedKey = "advantage"
@@ -138,6 +161,7 @@ class EnsembleDQNLoss(LossModule):
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
         prior_value: NestedKey = "prior_value"
+        ensemble_prior_value: NestedKey = "ensemble_prior_value"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -157,6 +181,8 @@ class EnsembleDQNLoss(LossModule):
         double_dqn: bool = True,
         delay_value: bool = True,
         use_action_mask: bool = True,
+        target_action: str = "member",
+        num_members: int | None = None,
     ) -> None:
         if not isinstance(value_network, TensorDictModule):
             from rpf_torchrl.modules.ensemble import EnsembleQNetwork, make_ensemble_value_module
@@ -174,7 +200,16 @@ class EnsembleDQNLoss(LossModule):
             raise ValueError(f"delta must be > 0, got {delta!r}")
         if double_dqn and not delay_value:
             raise ValueError("double_dqn=True requires delay_value=True")
+        if target_action not in TARGET_ACTIONS:
+            raise ValueError(f"target_action must be one of {TARGET_ACTIONS}, got {target_action!r}")
+        if target_action == "ensemble" and not double_dqn:
+            raise ValueError("target_action='ensemble' picks the Double DQN action at s': it needs double_dqn=True")
+        if num_members is not None and (isinstance(num_members, bool) or not isinstance(num_members, int)
+                                        or num_members < 1):
+            raise ValueError(f"num_members must be None or an int >= 1, got {num_members!r}")
         super().__init__()
+        self.target_action = target_action
+        self.num_members = num_members
         self.double_dqn = bool(double_dqn)
         self.delay_value = bool(delay_value)
         self.use_action_mask = bool(use_action_mask)
@@ -281,6 +316,9 @@ class EnsembleDQNLoss(LossModule):
         * without: the online ``f`` at ``s'`` (Double DQN's argmax), the target ``f`` at ``s'`` and the
           prior at ``[s', s]`` (``[K, 2M]``) — unless the batch carries ``prior_value`` at ``s`` and
           ``s'`` (stored at insertion), which are then used instead and no prior network runs.
+          With ``target_action="ensemble"`` the online ``f`` at ``s'`` runs on ``[K, K·M]`` instead (every
+          member on its ensemble's rows) and the prior there too unless ``("next", "ensemble_prior_value")``
+          is in the batch (``scripts/bench.py update``: 1.46× the update's time at K = 10, M = 32).
 
         The frozen prior is computed once per state and shared by the online and the target value at
         ``s'``: it is the same network in both (buffers, never trained; ``HardUpdate`` copies identical
@@ -381,7 +419,13 @@ class EnsembleDQNLoss(LossModule):
         next_td = tensordict.get("next")
         in_keys = self.value_network_in_keys
         q_next_online = None
-        if self.double_dqn:
+        if self.target_action == "ensemble":
+            q_KMA = self._online(tensordict.select(*in_keys)).get(keys.action_value)
+            with torch.no_grad():
+                rows = TensorDict({k: self._all_members_rows(next_td.get(k)) for k in in_keys},
+                                  batch_size=[K, self._group(K)[1] * M])
+                q_next_online = self._ensemble_mean(self._online(rows).get(keys.action_value))
+        elif self.double_dqn:
             both = TensorDict(
                 {k: torch.cat([tensordict.get(k), next_td.get(k)], dim=1) for k in in_keys},
                 batch_size=[K, 2 * M],
@@ -405,9 +449,10 @@ class EnsembleDQNLoss(LossModule):
         obs_KMO, next_obs_KMO = tensordict.get(obs_key), next_td.get(obs_key)
         _check_member_aligned_obs(net, obs_KMO, next_obs_KMO)
         beta, trunk = net.prior_scale, net.f.functional
+        ensemble = self.target_action == "ensemble"
         with torch.no_grad():
             # Separate [K, M] passes measured faster than one pass over stacked weight sets.
-            f_next_online = trunk(online_f, next_obs_KMO) if self.double_dqn else None
+            f_next_online = trunk(online_f, next_obs_KMO) if self.double_dqn and not ensemble else None
             # without a target network, the (detached) online f is the target's f
             if self.delay_value:
                 f_next_target = trunk(target_f, next_obs_KMO)
@@ -420,9 +465,17 @@ class EnsembleDQNLoss(LossModule):
                     # the prior once for [s', s]; p(s') serves the online and the target value alike
                     p_next, p_KMA = trunk(prior, torch.cat([next_obs_KMO, obs_KMO], dim=1)).chunk(2, dim=1)
                 q_next_target = f_next_target + beta * p_next
-                q_next_online = f_next_online + beta * p_next if self.double_dqn else None
+                q_next_online = f_next_online + beta * p_next if f_next_online is not None else None
             else:
                 q_next_target, q_next_online = f_next_target, f_next_online
+            if ensemble:  # every member on every row's s' of its ensemble, averaged over the members
+                rows = self._all_members_rows(next_obs_KMO)
+                q_next_online = self._ensemble_mean(trunk(online_f, rows))
+                if prior is not None:
+                    p_mean = next_td.get(self.tensor_keys.ensemble_prior_value, None)
+                    if p_mean is None:
+                        p_mean = self._ensemble_mean(trunk(prior, rows))
+                    q_next_online = q_next_online + beta * p_mean
         q_KMA = net.f.functional(online_f, obs_KMO)
         if prior is not None:
             q_KMA = q_KMA + beta * p_KMA
@@ -431,6 +484,27 @@ class EnsembleDQNLoss(LossModule):
             mask = self._next_action_mask(next_td)
             target_KM = self._td0_target(tensordict, q_next_online, q_next_target, mask)
         return q_sa_KM, target_KM
+
+    def _group(self, rows: int) -> tuple[int, int]:
+        """``(S, K)``: the batch's ``rows`` member rows as ``S`` ensembles of ``K`` (``num_members``)."""
+        K = self.num_members or rows
+        if rows % K:
+            raise ValueError(f"EnsembleDQNLoss(num_members={K}): the batch's {rows} member rows are not whole "
+                             f"ensembles of {K}")
+        return rows // K, K
+
+    def _all_members_rows(self, x: torch.Tensor) -> torch.Tensor:
+        """``[S K, M, *F]`` → ``[S K, K M, *F]``: row ``j`` holds every row of ``j``'s ensemble (member-aligned,
+        so member ``j`` runs on all of them)."""
+        S, K = self._group(x.shape[0])
+        tail = x.shape[2:]
+        return x.reshape(S, 1, K * x.shape[1], *tail).expand(S, K, K * x.shape[1], *tail).reshape(S * K, -1, *tail)
+
+    def _ensemble_mean(self, q_all: torch.Tensor) -> torch.Tensor:
+        """``[S K, K M, A]`` (member ``j`` on its ensemble's rows) → ``[S K, M, A]``: row ``(k, m)``'s mean over
+        the members ``j`` of its ensemble."""
+        S, K = self._group(q_all.shape[0])
+        return q_all.view(S, K, K, -1, q_all.shape[-1]).mean(1).reshape(S * K, -1, q_all.shape[-1])
 
     def _fast_weights(self):
         """``(net, online f, target f, prior)`` weight lists for the direct path, or ``None``.
@@ -513,6 +587,8 @@ def make_ensemble_dqn_loss(
     double_dqn: bool = True,
     delay_value: bool = True,
     use_action_mask: bool = True,
+    target_action: str = "member",
+    num_members: int | None = None,
 ) -> EnsembleDQNLoss:
     """Factory with the paper's defaults (Table II); see :class:`EnsembleDQNLoss`."""
     return EnsembleDQNLoss(
@@ -522,6 +598,8 @@ def make_ensemble_dqn_loss(
         double_dqn=double_dqn,
         delay_value=delay_value,
         use_action_mask=use_action_mask,
+        target_action=target_action,
+        num_members=num_members,
     )
 
 
@@ -569,6 +647,8 @@ def make_loss_and_updater(
     lr: float = 5e-4,
     use_action_mask: bool = True,
     fused_adam: bool = True,
+    target_action: str = "member",
+    num_members: int | None = None,
 ) -> tuple[EnsembleDQNLoss, HardUpdate, torch.optim.Adam]:
     """Loss, target updater and optimiser with the paper's defaults (Table II).
 
@@ -586,6 +666,8 @@ def make_loss_and_updater(
         delta=delta,
         double_dqn=double_dqn,
         use_action_mask=use_action_mask,
+        target_action=target_action,
+        num_members=num_members,
     )
     updater = HardUpdate(loss, value_network_update_interval=target_update_interval - 1)
     return loss, updater, make_optimizer(loss, lr=lr, fused=fused_adam)

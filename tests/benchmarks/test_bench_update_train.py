@@ -7,7 +7,7 @@ from rpf_torchrl.benchmarks import update as bench_update
 def test_update_benchmark_smoke(capsys):
     bench_update.main(["--capacity", "2000", "--repeats", "3", "--warmup", "1", "--threads", "1"])
     out = capsys.readouterr().out
-    assert "batched K=10" in out and "prior run K=10" in out and "loop 10" in out and "sample [10,32]" in out
+    assert "batched K=10" in out and "prior run K=10" in out and "ensemble target K=10" in out and "loop 10" in out and "sample [10,32]" in out
     assert "30% subnormal moments" in out and "flushing is" in out
 
 

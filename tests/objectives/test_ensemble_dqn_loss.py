@@ -438,3 +438,81 @@ def test_masking_on_and_a_batch_without_a_mask_is_a_clear_error():
     with pytest.raises(KeyError, match="use_action_mask=True"):
         EnsembleDQNLoss(net)(data)
     assert torch.isfinite(EnsembleDQNLoss(net, use_action_mask=False)(data)["loss"])
+
+
+# ---------------------------------------------------------------- target_action="ensemble"
+def _ensemble_target_by_hand(net, target_net, data, groups: int) -> torch.Tensor:
+    """y with a* = argmax of the mean over a row's ensemble (``groups`` consecutive blocks of members) of
+    every member's online Q at s', evaluated by the row's own target member."""
+    SK, M = data.batch_size
+    K = SK // groups
+    with torch.no_grad():
+        nxt = data["next", "observation"]
+        agents = [net.agent(g) if groups > 1 else net for g in range(groups)]
+        q_all = torch.stack([agents[g](nxt[g * K:(g + 1) * K].reshape(K * M, 27))
+                             for g in range(groups)])  # [G, K M, K, A] (acting mode: every member)
+        mean = q_all.mean(2).view(SK, M, 6)
+        a_star = mean.masked_fill(~data["next", "action_mask"], -float("inf")).argmax(-1, keepdim=True)
+        q_t = target_net(nxt, member_aligned=True).gather(-1, a_star).squeeze(-1)
+        not_term = (~data["next", "terminated"]).squeeze(-1).float()
+        return data["next", "reward"].squeeze(-1) + GAMMA * not_term * q_t
+
+
+@pytest.mark.parametrize("population", [1, 2])
+def test_ensemble_target_action_is_the_argmax_of_the_ensemble_mean(population):
+    torch.manual_seed(3)
+    K, M = 4, 12
+    nets = [EnsembleQNetwork(num_members=K) for _ in range(population)]
+    net = EnsembleQNetwork.stack(nets) if population > 1 else nets[0]
+    loss_fn = EnsembleDQNLoss(net, target_action="ensemble", num_members=K)
+    target_net = copy.deepcopy(net)
+    perturb_(net.f)  # the online f differs from the target's; the priors stay shared and frozen
+    data = batch(population * K, M, seed=5)
+    out = loss_fn(data)
+    y = _ensemble_target_by_hand(net, target_net, data, population)
+    torch.testing.assert_close(out["target_mean"], y.mean())
+    # with the stored mean prior (what the trainer gives it) the same target, without running the prior
+    with torch.no_grad():
+        p = torch.stack([(net.agent(g) if population > 1 else net).prior_values(
+            data["next", "observation"][g * K:(g + 1) * K].reshape(-1, 27)) for g in range(population)])  # [G, K M, K, A]
+        data.set(("next", "ensemble_prior_value"), p.mean(2).view(population * K, M, 6))
+    torch.testing.assert_close(loss_fn(data)["target_mean"], y.mean())
+    # and it is not the paper's target on this batch: some member's own best action differs
+    member = EnsembleDQNLoss(net)
+    member.target_value_network_params.update_(loss_fn.target_value_network_params)
+    assert not torch.allclose(member(data)["target_mean"], out["target_mean"])
+
+
+def test_ensemble_target_equals_member_target_for_one_member_and_generic_path():
+    torch.manual_seed(4)
+    net = EnsembleQNetwork(num_members=1, prior_scale=0.0)
+    data = batch(1, 16, seed=7)
+    ens, mem = EnsembleDQNLoss(net, target_action="ensemble"), EnsembleDQNLoss(net)
+    perturb_(net)
+    torch.testing.assert_close(ens(data)["loss"], mem(data)["loss"])
+    # the generic (module) path computes the same ensemble target as the direct one, gradients too
+    K = 3
+    net = EnsembleQNetwork(num_members=K)
+    net_g = copy.deepcopy(net)
+    fast, generic = EnsembleDQNLoss(net, target_action="ensemble"), _generic_loss(net_g, target_action="ensemble")
+    perturb_(net, seed=2)
+    perturb_(net_g, seed=2)
+    data = batch(K, 16, seed=8)
+    out_f, out_g = fast(data), generic(data)
+    for key in out_g.keys():
+        torch.testing.assert_close(out_f[key], out_g[key])
+    for a, b in zip(torch.autograd.grad(out_f["loss"], list(net.parameters())),
+                    torch.autograd.grad(out_g["loss"], list(net_g.parameters()))):
+        torch.testing.assert_close(a, b)
+
+
+def test_target_action_arguments_are_checked():
+    net = EnsembleQNetwork(num_members=3)
+    with pytest.raises(ValueError, match="target_action must be one of"):
+        EnsembleDQNLoss(net, target_action="mean")
+    with pytest.raises(ValueError, match="needs double_dqn=True"):
+        EnsembleDQNLoss(net, target_action="ensemble", double_dqn=False)
+    with pytest.raises(ValueError, match="num_members must be None or an int >= 1"):
+        EnsembleDQNLoss(net, target_action="ensemble", num_members=0)
+    with pytest.raises(ValueError, match="not whole ensembles of 2"):
+        EnsembleDQNLoss(net, target_action="ensemble", num_members=2)(batch(3, 4))
