@@ -19,6 +19,8 @@ RUNS = {  # name: (folder, what differs from the check)
     "terminal": (HERE / "terminal", "training.timeouts=terminal (the authors' later intersection code's time-outs)"),
     "f_joint128": (HERE / "f_joint128", "agent.network.joint_hidden=128 agent.network.prior_joint_hidden=64 (the "
                    "trainable network's joint layer twice as wide, the prior the paper's)"),
+    "ens_target": (HERE / "ens_target", "agent.target_action=ensemble (each member's Double DQN target evaluates "
+                   "the argmax of the ensemble's mean online Q at s'; not the paper's)"),
     "DQN (check)": (HERE.parent / "keras_check", "the check's Double DQN baseline (agent=dqn), for comparison"),
 }
 AGENT = {"DQN (check)": "dqn"}  # the runs that are not RPF
