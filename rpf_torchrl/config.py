@@ -52,7 +52,7 @@ class NetworkConfig:
     joint_hidden: int = 64
     prior_joint_hidden: Optional[int] = None  # the prior's joint width; None = joint_hidden (the authors')
     dueling: bool = True
-    init: str = "keras"  # the authors' Keras 2.3.1 init (EnsembleQNetwork's docstring)
+    init: str = "torch"  # nn.Linear's, measured (issue 30); "keras" = the authors' Keras 2.3.1 init
 
     def __post_init__(self) -> None:
         _check(self.init in INITS, "agent.network.init", self.init, f"{INITS}")

@@ -25,4 +25,4 @@ network:
   ego_hidden: 16           # ego dense layer
   joint_hidden: 64         # joint dense layer
   dueling: true            # dueling V + A head
-  init: keras              # weight init: keras (the authors' Keras 2.3.1 code, exactly), xavier_normal (untruncated, dense fans; the pre-round-3 default) or torch (nn.Linear's)
+  init: torch              # weight init: torch (nn.Linear's; the measured default, README Assumptions), keras (the authors' Keras 2.3.1 code, exactly) or xavier_normal (untruncated, dense fans; the pre-round-3 default)

@@ -23,4 +23,4 @@ network:
   joint_hidden: 64         # joint dense layer after concatenating ego and the 4 slots
   prior_joint_hidden: null # the prior's joint dense layer; null = joint_hidden (the authors' code: one architecture)
   dueling: true            # dueling V + A head (mean advantage)
-  init: keras              # weight init of f and the prior: keras (the authors' Keras 2.3.1 code, exactly), xavier_normal (untruncated, dense fans; the pre-round-3 default) or torch (nn.Linear's)
+  init: torch              # weight init of f and the prior: torch (nn.Linear's; the measured default, README Assumptions), keras (the authors' Keras 2.3.1 code, exactly) or xavier_normal (untruncated, dense fans; the pre-round-3 default)

@@ -469,14 +469,16 @@ class EnsembleQNetwork(nn.Module):
         dueling: dueling head ``V + (A − mean_a A)`` (True).
         init: for ``f`` and the prior alike (see :class:`EnsembleLinear`):
 
-            * ``"keras"`` (the default): what the authors' Keras 2.3.1 code gives
+            * ``"torch"`` (the default): ``nn.Linear``'s on every layer, U(±1/√fan_in) weights and biases —
+              the init that passes issue 30's calibration check at 1M (the authors' does not; README
+              Assumptions);
+            * ``"keras"``: what the authors' Keras 2.3.1 code gives
               (carljohanhoel/BayesianRLForAutonomousDriving ``src/network_architecture.py``) —
               ``glorot_normal`` (truncated at ±2σ, std corrected by 0.8796) on the slot, ego and joint
               layers, with Keras' fans (the first slot layer is a ``Conv1D`` of kernel 6: fan_in 6,
               fan_out 192), Keras' default ``glorot_uniform`` on the output (dueling) layer, zero biases;
             * ``"xavier_normal"``: untruncated Glorot-normal with dense fans on every layer, zero biases —
-              the default before round 3, whose prior is ~2.3× wider than the authors';
-            * ``"torch"``: ``nn.Linear``'s default on every layer.
+              the default before round 3, whose prior is ~2.3× wider than the authors'.
         num_cells, obs_dim: a plain ensemble MLP instead of the slot network — ``obs_dim`` inputs, hidden
             widths ``num_cells`` (TorchRL's ``MLP`` convention), ReLU, the same head; for any TorchRL task
             (e.g. ``obs_dim=4, n_actions=2, num_cells=[64, 64]`` for CartPole). The prior has the same
@@ -519,7 +521,7 @@ class EnsembleQNetwork(nn.Module):
         joint_hidden: int = 64,
         prior_joint_hidden: int | None = None,
         dueling: bool = True,
-        init: str = "keras",
+        init: str = "torch",
         population_size: int = 1,
         num_cells: Sequence[int] | None = None,
         obs_dim: int | None = None,

@@ -103,8 +103,9 @@ KERAS_LAYERS = {
 @pytest.mark.parametrize("part", ["f", "prior"])
 def test_keras_init_matches_keras_2_3_1_per_layer(part):
     torch.manual_seed(3)
-    net = EnsembleQNetwork(num_members=400)  # the default init: ~10^4-10^6 draws per layer
-    assert net.init == "keras" and NetworkConfig().init == "keras"
+    net = EnsembleQNetwork(num_members=400, init="keras")  # ~10^4-10^6 draws per layer
+    # the default is torch's, measured (issue 30: the authors' init fails the 1M calibration check)
+    assert EnsembleQNetwork(num_members=2).init == "torch" and NetworkConfig().init == "torch"
     trunk = getattr(net, part)
     layers = dict(zip(trunk._layer_names(), trunk.layers()))
     assert set(layers) == set(KERAS_LAYERS)
@@ -131,7 +132,7 @@ def test_keras_init_matches_keras_2_3_1_per_layer(part):
 
 def test_keras_init_on_the_mlp_family_glorot_normal_hidden_uniform_head():
     torch.manual_seed(4)
-    net = EnsembleQNetwork(num_members=300, obs_dim=4, n_actions=2, num_cells=[64, 64], dueling=False)
+    net = EnsembleQNetwork(num_members=300, obs_dim=4, n_actions=2, num_cells=[64, 64], dueling=False, init="keras")
     assert [l.init for l in net.f.layers()] == ["glorot_normal", "glorot_normal", "glorot_uniform"]
     head = net.prior.head.weight
     assert head.abs().max().item() <= (6 / 66) ** 0.5 and head.abs().max().item() > 0.97 * (6 / 66) ** 0.5
