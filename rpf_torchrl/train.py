@@ -408,7 +408,12 @@ class Trainer:
         self.loss.load_state_dict(_cat([s["loss"] for s in states]))
         optim = states[0]["optim"]
         optim["state"] = {p: _cat([s["optim"]["state"][p] for s in states]) for p in optim["state"]}
+        # Adam's moments come from the checkpoint, its settings (lr, the kernel) from this run's config:
+        # load_state_dict would restore the saved ones, so a fork with a changed agent.lr would keep the old
+        settings = [{k: v for k, v in g.items() if k != "params"} for g in self.optim.param_groups]
         self.optim.load_state_dict(optim)
+        for group, own in zip(self.optim.param_groups, settings):
+            group.update(own)
         self.updater.counter = states[0]["updater_counter"]
         env_state = _cat([s["env"] for s in states])
         extras = [s["env"]["_extra_state"] for s in states]

@@ -69,6 +69,21 @@ def test_a_fork_with_a_changed_key_keeps_the_history_and_records_the_change(pare
     assert cfg["agent"]["lr"] == 1e-3 and cfg["training"]["fork_from"] == str(parent)
 
 
+def test_a_fork_trains_at_its_own_learning_rate_with_the_parents_moments(parent, tmp_path):
+    # torch's Optimizer.load_state_dict restores the saved lr too: the fork's config must win over it
+    from rpf_torchrl.train import Trainer
+
+    trainer = Trainer(to_config(compose(POP + [f"training.fork_from={parent}", "agent.lr=1e-3"])), tmp_path / "f")
+    try:
+        assert trainer.load_checkpoint()
+        assert [g["lr"] for g in trainer.optim.param_groups] == [1e-3] * len(trainer.optim.param_groups)
+        moments = [trainer.optim.state[p]["exp_avg"] for p in trainer.optim.param_groups[0]["params"]]
+        assert moments and any(bool(m.abs().sum() > 0) for m in moments)  # the parent's, not fresh zeros
+    finally:
+        for lock in trainer.locks:
+            lock.release()
+
+
 def test_a_single_run_forks_one_seed_of_a_population(parent, tmp_path):
     train(compose(TINY + ["seed=1", f"training.fork_from={parent}"]), run_dir=tmp_path / "alone")
     pop = tmp_path / "pop"
