@@ -16,7 +16,7 @@ training:
   replay_capacity: 60000   # replay memory (the paper: 500k): every transition of the run
   checkpoint_interval: 10000  # steps between checkpoints
 agent:
-  target_update_interval: 3000  # hard target update every N updates (the paper: 20k; 1000 and 2000 let Q run away)
+  target_update_interval: 2500  # hard target update every N updates (the paper: 20k; torch init: 3000 left RPF seed 0 at 0.84, 2000 ran DQN seed 1 away)
   eps_annealing_steps: 20000    # DQN: epsilon 1 -> 0.05 over the first third of the run (the paper: 1M of 3M)
 evaluation:
   interval: 10000          # steps between evaluations (the paper: 50k)
