@@ -291,6 +291,18 @@ def own_member(values_KMKA: torch.Tensor, num_members: int) -> torch.Tensor:
     return values_KMKA.gather(2, k).squeeze(2)
 
 
+def select_priors(batch: TensorDict, num_members: int, *, ensemble_mean: bool = False) -> TensorDict:
+    """In place on a sampled member-aligned batch ``[S K, M]`` whose stored priors (:data:`PRIOR_KEYS`) are
+    every member's, ``[S K, M, K, A]``: keep the row's own member's (:func:`own_member`); with
+    ``ensemble_mean`` first add their mean at s', ``("next", "ensemble_prior_value")`` ``[S K, M, A]``, the
+    mean prior of the row's seed's members (what ``target_action="ensemble"`` reads)."""
+    if ensemble_mean:
+        batch.set(("next", "ensemble_prior_value"), batch.get(PRIOR_KEYS[1]).mean(2))
+    for key in PRIOR_KEYS:
+        batch.set(key, own_member(batch.get(key), num_members))
+    return batch
+
+
 class Trainer:
     """Holds every piece of a run; :meth:`run` trains, evaluates, logs and checkpoints.
 
@@ -751,10 +763,7 @@ class Trainer:
         ``agent.target_action="ensemble"``, also the mean of the seed's stored priors at s')."""
         batch = self.replay.sample()
         if self.net.prior is not None:
-            if self.cfg.agent.target_action == "ensemble":  # the seed's members' mean prior at s'
-                batch.set(("next", "ensemble_prior_value"), batch.get(PRIOR_KEYS[1]).mean(2))
-            for key in PRIOR_KEYS:
-                batch.set(key, own_member(batch.get(key), self.cfg.agent.num_members))
+            select_priors(batch, self.cfg.agent.num_members, ensemble_mean=self.cfg.agent.target_action == "ensemble")
         return batch
 
     def _update(self, n: int) -> None:
@@ -885,6 +894,7 @@ def train(cfg: DictConfig | Config, run_dir: str | os.PathLike | None = None) ->
 
 __all__ = [
     "PRIOR_KEYS",
+    "select_priors",
     "REPLAY_KEYS",
     "SEED_OFFSETS",
     "Trainer",

@@ -43,7 +43,7 @@ from tensordict import TensorDict
 from rpf_torchrl.data import BootstrapReplayBuffer
 from rpf_torchrl.modules import EnsembleQNetwork
 from rpf_torchrl.objectives import make_loss_and_updater, update_step
-from rpf_torchrl.train import PRIOR_KEYS, flush_denormal_enabled, own_member
+from rpf_torchrl.train import PRIOR_KEYS, flush_denormal_enabled, select_priors
 
 from rpf_torchrl.layout import N_ACTIONS, OBS_DIM  # noqa: E402
 
@@ -118,12 +118,11 @@ class _Agent:
 
     def update(self) -> None:
         batch = self.rb.sample()
-        if self.ensemble and self.stored_prior:  # what Trainer._sample adds
-            batch.set(("next", "ensemble_prior_value"), batch.get(PRIOR_KEYS[1]).mean(2))
-        for key in PRIOR_KEYS:
-            value = batch.pop(key, None)
-            if self.stored_prior:
-                batch.set(key, own_member(value, self.net.num_members))
+        if self.stored_prior:  # what Trainer._sample does
+            select_priors(batch, self.net.num_members, ensemble_mean=self.ensemble)
+        else:  # the prior network runs in the update
+            for key in PRIOR_KEYS:
+                batch.pop(key, None)
         update_step(batch, self.loss, self.optim, self.updater)
 
 
