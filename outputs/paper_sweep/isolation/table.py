@@ -22,8 +22,11 @@ RUNS = {  # name: (folder, what differs from the check)
     "ens_target": (HERE / "ens_target", "agent.target_action=ensemble (each member's Double DQN target evaluates "
                    "the argmax of the ensemble's mean online Q at s'; not the paper's)"),
     "DQN (check)": (HERE.parent / "keras_check", "the check's Double DQN baseline (agent=dqn), for comparison"),
+    "DQN (torch)": (HERE / "dqn_torch", "the full re-run's Double DQN on the torch init (agent=dqn "
+                    "agent.network.init=torch; seeds 0–2 of its population of seeds 0–4), for comparison"),
 }
-AGENT = {"DQN (check)": "dqn"}  # the runs that are not RPF
+AGENT = {"DQN (check)": "dqn", "DQN (torch)": "dqn"}  # the runs that are not RPF
+BASELINE = {"check": "DQN (check)", "torch_init": "DQN (torch)"}  # RPF run: the DQN on its init (the return bar)
 SEEDS = (0, 1, 2)
 
 
@@ -66,7 +69,7 @@ def verdict(per_seed):
 def main():
     data = {name: load(folder, AGENT.get(name, "rpf")) for name, (folder, _) in RUNS.items()}
     data = {k: v for k, v in data.items() if len(v) == len(SEEDS)}
-    steps = sorted({k for v in data.values() for s in v.values() for k in s if k >= 200_000})
+    steps = sorted({k for v in data.values() for s in v.values() for k in s if 200_000 <= k <= 1_000_000})  # the check's span
     lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
              "/ mean test return, as ranges over seeds 0–2 (100 test episodes each, greedy, no criterion).", "",
              "| step | " + " | ".join(data) + " |", "|---" * (len(data) + 1) + "|"]
@@ -81,6 +84,19 @@ def main():
         judged = last >= 1_000_000  # the share and the first-decision bars are judged at 1M
         lines.append(f"| {n} | {RUNS[n][1]} | {last // 1000}k | {a if last >= 500_000 else '—'} | "
                      f"{b if judged else '—'} | {c if judged else '—'} |")
+    lines += ["", "The last bar: RPF's mean test return over seeds 0–2 at 1M ≥ that of DQN on the same init.", "",
+              "| run | RPF return at 1M | DQN | its return at 1M | RPF ≥ DQN |", "|---|---|---|---|---|"]
+    for n, base in BASELINE.items():
+        ret = {k: [data[k][s][1_000_000]["eval/return"] for s in data[k] if 1_000_000 in data[k][s]]
+               for k in (n, base) if k in data}
+        if len(ret.get(n, [])) < len(SEEDS):
+            continue
+        rpf = sum(ret[n]) / len(ret[n])
+        if len(ret.get(base, [])) < len(SEEDS):
+            lines.append(f"| {n} | {rpf:.3f} | {base} | not there yet | — |")
+            continue
+        dqn = sum(ret[base]) / len(ret[base])
+        lines.append(f"| {n} | {rpf:.3f} | {base} | {dqn:.3f} | {'yes' if rpf >= dqn else '**no**'} |")
     (HERE / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
