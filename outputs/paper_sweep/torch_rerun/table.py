@@ -1,0 +1,67 @@
+"""The full re-run on the torch init (issue 30 item 4) as it goes, evaluation by evaluation.
+
+Reads each seed's ``metrics.csv`` (copied into ``<agent>_seed<s>/`` here) and writes ``table.md``: for every
+evaluation step, RPF's and DQN's ranges over the seeds evaluated at that step of the columns the re-run is judged
+on, with the count of seeds, and at each method's last step the item's bars (judged at 3M). The cells are those of
+``../isolation/table.py``. Run from this folder: ``python table.py``.
+"""
+import csv
+import importlib.util
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+_spec = importlib.util.spec_from_file_location("isolation_table", HERE.parent / "isolation" / "table.py")
+iso = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(iso)
+SEEDS = (0, 1, 2, 3, 4)
+
+
+def load(agent):
+    out = {}
+    for s in SEEDS:
+        m = HERE / f"{agent}_seed{s}" / "metrics.csv"
+        if m.exists():
+            with open(m) as f:
+                out[s] = {int(r["step"]): {k: float(v) for k, v in r.items() if k != "step"} for r in csv.DictReader(f)}
+    return out
+
+
+def cell(per_seed, step):
+    have = {s: v for s, v in per_seed.items() if step in v}
+    if not have:
+        return "—"
+    iso.SEEDS = tuple(have)  # iso.cell wants every seed it is given
+    return f"{iso.cell(have, step)} ({len(have)})"
+
+
+def main():
+    data = {"RPF": load("rpf"), "DQN": load("dqn")}
+    steps = sorted({k for v in data.values() for s in v.values() for k in s})
+    lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
+             "/ mean test return, as ranges over the seeds evaluated at that step (their number in brackets; 100 test "
+             "episodes each, greedy, no criterion).", "",
+             "| step | RPF | DQN |", "|---|---|---|"]
+    lines += [f"| {step // 1000}k | {cell(data['RPF'], step)} | {cell(data['DQN'], step)} |" for step in steps]
+    rpf, dqn = data["RPF"], data["DQN"]
+    done = [s for s in SEEDS if 3_000_000 in rpf.get(s, {})] == list(SEEDS) and all(
+        3_000_000 in dqn.get(s, {}) for s in SEEDS)
+    lines += ["", "Item 4's bars at 3M: every RPF seed with Q > 1 in ≤ 5% of decisions and Q at the first decision "
+              "within 0.1 of the return; RPF's mean return above DQN's.", ""]
+    if not done:
+        lines.append("Not all ten runs are at 3M yet.")
+    else:
+        at = {n: [d[s][3_000_000] for s in SEEDS] for n, d in data.items()}
+        above = max(r["eval/share_q_above_1"] for r in at["RPF"])
+        gap = max(abs(r["eval/q0_mean"] - r["eval/return0_mean"]) for r in at["RPF"])
+        ret = {n: sum(r["eval/return"] for r in v) / len(v) for n, v in at.items()}
+        yn = lambda b: "yes" if b else "**no**"
+        lines += ["| bar | RPF at 3M | met |", "|---|---|---|",
+                  f"| Q > 1 ≤ 5% (worst seed) | {100 * above:.1f}% | {yn(above <= 0.05)} |",
+                  f"| abs(Q0 − return) ≤ 0.1 (worst seed) | {gap:.3f} | {yn(gap <= 0.1)} |",
+                  f"| mean return > DQN's | {ret['RPF']:.3f} vs {ret['DQN']:.3f} | {yn(ret['RPF'] > ret['DQN'])} |"]
+    (HERE / "table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
