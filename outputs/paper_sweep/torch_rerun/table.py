@@ -5,7 +5,6 @@ evaluation step, RPF's and DQN's ranges over the seeds evaluated at that step of
 on, with the count of seeds, and at each method's last step the item's bars (judged at 3M). The cells are those of
 ``../isolation/table.py``. Run from this folder: ``python table.py``.
 """
-import csv
 import importlib.util
 from pathlib import Path
 
@@ -14,16 +13,6 @@ _spec = importlib.util.spec_from_file_location("isolation_table", HERE.parent / 
 iso = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(iso)
 SEEDS = (0, 1, 2, 3, 4)
-
-
-def load(agent):
-    out = {}
-    for s in SEEDS:
-        m = HERE / f"{agent}_seed{s}" / "metrics.csv"
-        if m.exists():
-            with open(m) as f:
-                out[s] = {int(r["step"]): {k: float(v) for k, v in r.items() if k != "step"} for r in csv.DictReader(f)}
-    return out
 
 
 def cell(per_seed, step):
@@ -35,7 +24,8 @@ def cell(per_seed, step):
 
 
 def main():
-    data = {"RPF": load("rpf"), "DQN": load("dqn")}
+    iso.SEEDS = SEEDS
+    data = {"RPF": iso.load(HERE, "rpf"), "DQN": iso.load(HERE, "dqn")}
     steps = sorted({k for v in data.values() for s in v.values() for k in s})
     lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
              "/ mean test return, as ranges over the seeds evaluated at that step (their number in brackets; 100 test "
