@@ -599,15 +599,16 @@ def format_prior_spread(result: dict[str, Any]) -> str:
 
 
 # --------------------------------------------------------------------------------------------- ablation
-def parse_groups(specs: Sequence[str]) -> dict[str, Path]:
-    """``["label=folder", ...]`` → ``{label: folder}``; a spec without ``=`` or a missing folder is refused."""
+def parse_groups(specs: Sequence[str], *, what: str = "group") -> dict[str, Path]:
+    """``["label=folder", ...]`` → ``{label: folder}``; a spec without ``=`` or a missing folder is refused
+    (the message names the option as ``what``)."""
     groups: dict[str, Path] = {}
     for spec in specs:
         label, sep, folder = spec.partition("=")
         if not sep or not label or not folder:
-            raise ValueError(f"group {spec!r} is not LABEL=FOLDER")
+            raise ValueError(f"{what} {spec!r} is not LABEL=FOLDER")
         if not Path(folder).is_dir():
-            raise FileNotFoundError(f"group {label}: {folder}: no such folder")
+            raise FileNotFoundError(f"{what} {label}: {folder}: no such folder")
         groups[label] = Path(folder)
     if not groups:
         raise ValueError("no groups: give LABEL=FOLDER (one agent's runs per folder)")

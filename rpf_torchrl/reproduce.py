@@ -390,14 +390,35 @@ def _collision_count(rows: list[dict[str, str]]) -> str | None:
     return f"{n} in {sum(int(r['episodes']) for r in rows)}"
 
 
-def claims_report(out_dir: str | Path) -> str:
+def claims_report(out_dir: str | Path, *, beside: dict[str, str | Path] | None = None) -> str:
     """The paper's five claims (Sect. IV) beside what a summarised sweep measured, as a Markdown table,
     then a second one of the figures beyond the paper (AUCs of c_v, the suggested c_v^safe against 0.2),
     from the files :func:`summarize` wrote to ``out_dir`` (``summary.json``, ``per_seed.csv``,
     ``metrics_<agent>_seed<s>.csv``). Figures only: whether each claim is reproduced is for the reader.
 
-    Raises ``FileNotFoundError`` naming a missing file, ``ValueError`` if the summary lacks RPF or DQN.
+    ``beside``: ``{label: folder}`` of other summarised sweeps (e.g. an earlier run of the sweep), each one
+    more column of both tables, headed by its label and scale (a figure beyond the paper that a folder lacks
+    reads ``n/a``).
+
+    Raises ``FileNotFoundError`` naming a missing file, ``ValueError`` if a summary lacks RPF or DQN.
     """
+    scale, rows, beyond_rows = _claim_rows(out_dir)
+    others = {label: _claim_rows(folder) for label, folder in (beside or {}).items()}
+    head = (f"| # | the paper (Sect. IV) | measured here ({scale}) |"
+            + "".join(f" {label} ({o[0]}) |" for label, o in others.items())
+            + "\n|---|---|---|" + "---|" * len(others) + "\n")
+    table = head + "".join(f"| {n} | {claim} | {measured} |" + "".join(f" {o[1][i][2]} |" for o in others.values())
+                           + "\n" for i, (n, claim, measured) in enumerate(rows))
+    beyond_head = ("\n| beyond the paper | measured here |" + "".join(f" {label} |" for label in others)
+                   + "\n|---|---|" + "---|" * len(others) + "\n")
+    return table + beyond_head + "".join(
+        f"| {what} | {measured} |" + "".join(f" {dict(o[2]).get(what, 'n/a')} |" for o in others.values()) + "\n"
+        for what, measured in beyond_rows)
+
+
+def _claim_rows(out_dir: str | Path) -> tuple[str, list[tuple[str, str, str]], list[tuple[str, str]]]:
+    """:func:`claims_report`'s figures for one summarised sweep: its scale label, the five claims' rows
+    ``(number, claim, measured)`` and the rows beyond the paper ``(what, measured)``."""
     out_dir = Path(out_dir)
     summary = json.loads((out_dir / "summary.json").read_text())
     seeds = summary["scale"]["seeds_per_agent"]
@@ -471,9 +492,6 @@ def claims_report(out_dir: str | Path) -> str:
         ("5", "fallback use grows with the speed of the others",
          f"episodes with a_safe at c_v^safe = 0.2: {fallback}"),
     ]
-    head = (f"| # | the paper (Sect. IV) | measured here ({steps_label(steps)} steps, "
-            f"{summary['scale']['seeds']} seeds) |\n|---|---|---|\n")
-    table = head + "".join(f"| {n} | {claim} | {measured} |\n" for n, claim, measured in rows)
     by_speed = beyond.get("auc_ood_vs_in_distribution_by_speed", {})
     fastest = max(ood.get("rpf_gated", {}), key=float, default=None)
 
@@ -516,8 +534,7 @@ def claims_report(out_dir: str | Path) -> str:
             "with mean Q above 1 (the largest possible return)",
             "; ".join(f"{agent.upper()} {_pm(c['q0_mean'])} vs {_pm(c['return0_mean'])}, {_pm(c['share_q_above_1'])}"
                       for agent, c in calibration.items())))
-    return (table + "\n| beyond the paper | measured here |\n|---|---|\n"
-            + "".join(f"| {what} | {measured} |\n" for what, measured in beyond_rows))
+    return f"{steps_label(steps)} steps, {summary['scale']['seeds']} seeds", rows, beyond_rows
 
 
 VARIANT_LABELS = {"rpf": "RPF, no criterion", "rpf_gated": "RPF, c_v^safe = 0.2",

@@ -4,6 +4,7 @@
     python scripts/reproduce.py evaluate --sweep-dir outputs/paper_runs [--min-step N]
     python scripts/reproduce.py summarize --sweep-dir outputs/paper_runs --out outputs/paper [--min-step N]
     python scripts/reproduce.py report --out outputs/paper     # the paper's claims beside the figures, and the results tables (claims.md)
+    python scripts/reproduce.py report --out outputs/paper --beside "xavier_normal=<an earlier summary>"   # one more column
 
     # the analyses the claims rest on (rpf_torchrl.analysis), on any sweep folder, agent file or evaluations folder:
     python scripts/reproduce.py calibration  <sweep or agent files...> [--milestone STEP] [--json out.json]
@@ -35,7 +36,7 @@ from pathlib import Path
 from rpf_torchrl.checkpoint import RunFolderError, write_replacing
 from rpf_torchrl.evaluation import AgentFileError
 from rpf_torchrl.analysis import STAGES as ANALYSES
-from rpf_torchrl.analysis import run_stage
+from rpf_torchrl.analysis import parse_groups, run_stage
 from rpf_torchrl.reproduce import _finite_or_null, claims_report, evaluate_runs, results_tables, summarize, summarize_milestones
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -64,6 +65,8 @@ def main(argv=None):
     p.add_argument("--inits", nargs="+", default=["keras", "xavier_normal", "torch"], help="prior-spread: network inits")
     p.add_argument("--num-states", type=int, default=10_000, help="prior-spread: simulator states (a multiple of 10)")
     p.add_argument("--group", action="append", default=[], help="ablation: LABEL=FOLDER (one agent's runs), repeated")
+    p.add_argument("--beside", action="append", default=[],
+                   help="report: LABEL=FOLDER of another summarised sweep, one more column of the claims, repeated")
     p.add_argument("--at-steps", type=int, nargs="+", default=[500_000, 750_000, 1_000_000], help="ablation: steps")
     p.add_argument("--figure", default=None, help="ablation: write the time-out curves here (png)")
     p.add_argument("--json", default=None, help="analyses: also write the full result as JSON here")
@@ -97,7 +100,8 @@ def main(argv=None):
             evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step, force=a.force, milestone=a.milestone)
         elif a.stage == "report":
             try:
-                table = claims_report(a.out) + "\n" + results_tables(a.out)
+                beside = parse_groups(a.beside, what="--beside") if a.beside else None
+                table = claims_report(a.out, beside=beside) + "\n" + results_tables(a.out)
             except (FileNotFoundError, ValueError) as e:  # a missing or partial summary: one line naming it
                 raise SystemExit(f"error: {e}") from None
             write_replacing(Path(a.out) / "claims.md", table)

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 import shutil
 import warnings
 
@@ -166,3 +167,25 @@ def test_results_tables_give_each_variant_in_and_out_of_distribution(sweep, tmp_
     (tmp_path / "per_seed.csv").unlink()
     with pytest.raises(FileNotFoundError, match="per_seed.csv"):
         results_tables(tmp_path)
+
+
+def test_claims_report_sets_other_summaries_beside_as_columns(sweep, tmp_path):
+    evaluate_runs(sweep)
+    summarize(sweep, tmp_path / "now")
+    summarize(sweep, tmp_path / "before")
+    alone = claims_report(tmp_path / "now").splitlines()
+    both = claims_report(tmp_path / "now", beside={"before": tmp_path / "before"}).splitlines()
+    assert len(both) == len(alone)
+    assert both[0] == alone[0] + " before (0.3k steps, 2 seeds) |" and both[1] == "|---|---|---|---|"
+    for a, b in zip(alone[2:7], both[2:7]):  # the same sweep: each claim's figures twice
+        assert b == a + " " + a.split(" | ", 2)[2]
+    assert both[8] == "| beyond the paper | measured here | before |" and both[9] == "|---|---|---|"
+    # a figure beyond the paper that the other summary lacks reads n/a
+    s = json.loads((tmp_path / "before" / "summary.json").read_text())
+    del s["beyond_paper"]["value_calibration"]
+    (tmp_path / "before" / "summary.json").write_text(json.dumps(s))
+    last = claims_report(tmp_path / "now", beside={"before": tmp_path / "before"}).splitlines()[-1]
+    assert last.startswith("| value calibration") and last.endswith(" n/a |")
+    (tmp_path / "before" / "summary.json").unlink()
+    with pytest.raises(FileNotFoundError, match=re.escape(str(tmp_path / "before" / "summary.json"))):
+        claims_report(tmp_path / "now", beside={"before": tmp_path / "before"})

@@ -219,6 +219,13 @@ def test_reproduce_report_writes_claims_md_or_names_the_missing_file(tmp_path, c
     assert "| where the ego was at the decisions" in claims and "| value calibration:" in claims
     assert "RPF learns faster" in table and "fallback use grows" in table
     assert "\n| in distribution (" in table and "\n| out of distribution: set speed" in table  # results_tables
+    # --beside LABEL=FOLDER: another summary as one more column; a spec that is not LABEL=FOLDER is refused
+    _script("reproduce").main(["report", "--out", str(tmp_path), "--beside", f"again={tmp_path}"])
+    assert (tmp_path / "claims.md").read_text().splitlines()[0].endswith(" again (3M steps, 5 seeds) |")
+    with pytest.raises(SystemExit, match=re.escape("--beside 'again' is not LABEL=FOLDER")):
+        _script("reproduce").main(["report", "--out", str(tmp_path), "--beside", "again"])
+    with pytest.raises(SystemExit, match="--beside again: .*nowhere: no such folder"):
+        _script("reproduce").main(["report", "--out", str(tmp_path), "--beside", f"again={tmp_path / 'nowhere'}"])
 
 
 def test_reproduce_train_runs_one_population_per_agent(tmp_path):
