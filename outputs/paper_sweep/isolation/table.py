@@ -30,9 +30,9 @@ BASELINE = {"check": "DQN (check)", "torch_init": "DQN (torch)"}  # RPF run: the
 SEEDS = (0, 1, 2)
 
 
-def load(folder, agent="rpf"):
+def load(folder, agent="rpf", seeds=SEEDS):
     out = {}
-    for s in SEEDS:
+    for s in seeds:
         m = folder / f"{agent}_seed{s}" / "metrics.csv"
         if m.exists():
             with open(m) as f:
@@ -47,7 +47,7 @@ def rng(vals, fmt="{:.2f}"):
 
 def cell(per_seed, step):
     rows = [per_seed[s][step] for s in per_seed if step in per_seed[s]]
-    if len(rows) < len(SEEDS):
+    if len(rows) < len(per_seed):  # only steps that every seed has
         return "—"
     to = rng([r["eval/timeout_rate"] for r in rows])
     over = rng([r["eval/q0_mean"] - r["eval/return0_mean"] for r in rows], "{:+.2f}")

@@ -19,13 +19,11 @@ def cell(per_seed, step):
     have = {s: v for s, v in per_seed.items() if step in v}
     if not have:
         return "—"
-    iso.SEEDS = tuple(have)  # iso.cell wants every seed it is given
     return f"{iso.cell(have, step)} ({len(have)})"
 
 
 def main():
-    iso.SEEDS = SEEDS
-    data = {"RPF": iso.load(HERE, "rpf"), "DQN": iso.load(HERE, "dqn")}
+    data = {"RPF": iso.load(HERE, "rpf", SEEDS), "DQN": iso.load(HERE, "dqn", SEEDS)}
     steps = sorted({k for v in data.values() for s in v.values() for k in s})
     lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
              "/ mean test return, as ranges over the seeds evaluated at that step (their number in brackets; 100 test "
