@@ -172,7 +172,7 @@ def test_results_tables_give_each_variant_in_and_out_of_distribution(sweep, tmp_
 def test_claims_report_sets_other_summaries_beside_as_columns(sweep, tmp_path):
     evaluate_runs(sweep)
     summarize(sweep, tmp_path / "now")
-    summarize(sweep, tmp_path / "before")
+    shutil.copytree(tmp_path / "now", tmp_path / "before")
     alone = claims_report(tmp_path / "now").splitlines()
     both = claims_report(tmp_path / "now", beside={"before": tmp_path / "before"}).splitlines()
     assert len(both) == len(alone)
