@@ -1,4 +1,5 @@
-"""The paper's result figures (Hoel, Tram, Sjöberg, ITSC 2020, Sect. IV, Fig. 5-8) from a sweep folder.
+"""The paper's result figures (Hoel, Tram, Sjöberg, ITSC 2020, Sect. IV, Fig. 5-8), and one of value
+calibration, from a sweep folder.
 
 A *sweep folder* holds one run folder per training job, named ``<agent>_seed<seed>`` (``rpf_seed0``,
 ``dqn_seed3``, ...), at any depth below it (``outputs/paper_runs/rpf_seed0``,
@@ -19,6 +20,9 @@ Figures (each function returns the path of the PNG it wrote):
   collision, t=0 at the collision (needs the RPF runs' ``evaluation.json``);
 * :func:`plot_ood` — Fig. 8, collision rate and fallback share against the surrounding vehicles' set
   speed (needs ``evaluation.json``);
+* :func:`plot_calibration` — not the paper's: the value estimate at the first decision against the
+  return got, and the share of decisions with mean Q above 1, over training steps (needs the calibration
+  columns of ``metrics.csv``);
 * :func:`plot_all` — every figure whose inputs exist.
 
 Standard deviations are over seeds with ``ddof=0`` (a single seed gives a zero-width band). Runs of one
@@ -444,6 +448,48 @@ def plot_ood(sweep: Sweep, out: str | os.PathLike) -> Path:
     return _save(fig, out)
 
 
+def plot_calibration(sweep: Sweep, out: str | os.PathLike) -> Path:
+    """Value calibration over training (not a figure of the paper): (a) the mean Q of the recommended action
+    at the first decision of the test episodes (solid) and the discounted return then got from it (dashed),
+    (b) the share of test decisions whose mean Q exceeds 1, the largest return an episode can give; mean ±
+    std over seeds, one colour per agent (needs the ``eval/q0_mean``, ``eval/return0_mean`` and
+    ``eval/share_q_above_1`` columns of ``metrics.csv``). A value runaway shows as (a)'s solid line leaving
+    the dashed one and (b) rising."""
+    fig, (ax_a, ax_b) = _new_figure(2, figsize=(7.0, 6.4))
+    columns = (("eval/q0_mean", ax_a, "-"), ("eval/return0_mean", ax_a, "--"), ("eval/share_q_above_1", ax_b, "-"))
+    max_step, handles = 0.0, []
+    for agent in sweep:
+        steps, _ = seed_matrix(sweep[agent], "eval/q0_mean")
+        max_step = max(max_step, steps.max() if steps.size else 0.0)
+    scale, xlabel = _step_scale(max_step)
+    for i, (agent, runs) in enumerate(sweep.items()):
+        c, n = _color(agent, i), 0
+        for column, ax, ls in columns:
+            steps, vals = seed_matrix(runs, column)
+            if not steps.size:
+                continue
+            n = max(n, vals.shape[0])
+            mu, sd = _mean_std(vals)
+            ax.plot(steps / scale, mu, ls, color=c)
+            ax.fill_between(steps / scale, mu - sd, mu + sd, color=c, alpha=0.2, linewidth=0)
+        if n:
+            handles.append(Line2D([], [], color=c, lw=6, alpha=0.6, label=f"{_label(agent)} ({_seeds_text(n)})"))
+    ax_a.legend(handles=handles + [Line2D([], [], color="k", ls="-", label="mean Q of the recommended action"),
+                                   Line2D([], [], color="k", ls="--", label="discounted return got")],
+                fontsize="small", loc="best")
+    ax_a.set_ylabel("at the first decision [-]")
+    ax_a.set_title("(a) mean Q at the first decision of the test episodes against the return got")
+    ax_b.axhline(0.0, color="k", lw=0.5)
+    ax_b.set_ylabel("share of decisions [-]")
+    ax_b.set_title("(b) share of test decisions with mean Q > 1 (above any return)")
+    for ax in (ax_a, ax_b):
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"Value calibration on the test episodes during training (not in the paper)\n"
+                 f"mean ± std over seeds, up to {max_step:,.0f} training steps", fontsize="medium")
+    return _save(fig, out)
+
+
 # ---------------------------------------------------------------------------------------------- all
 
 
@@ -452,6 +498,7 @@ FIGURES = {
     "fig6_cv.png": plot_cv,
     "fig7_cv_before_collision.png": plot_cv_before_collision,
     "fig8_ood.png": plot_ood,
+    "calibration.png": plot_calibration,
 }
 
 
@@ -476,6 +523,11 @@ def _missing_inputs(sweep: Sweep, name: str) -> str | None:
     if name == "fig8_ood.png":
         if not any(e.get("ood") for r in sweep.values() for e in _with_evaluation(r).values()):
             return "no run has an evaluation.json with out-of-distribution results"
+        return None
+    if name == "calibration.png":
+        columns = ("eval/q0_mean", "eval/return0_mean", "eval/share_q_above_1")
+        if not any(seed_matrix(r, c)[0].size for r in sweep.values() for c in columns):
+            return "no metrics.csv has the calibration columns (eval/q0_mean, eval/return0_mean, eval/share_q_above_1)"
         return None
     raise KeyError(name)
 

@@ -1,4 +1,5 @@
-"""Make the paper's result figures (Fig. 5-8) from a sweep folder of ``<agent>_seed<seed>`` runs.
+"""Make the paper's result figures (Fig. 5-8), and the value calibration over training, from a sweep folder of
+``<agent>_seed<seed>`` runs.
 
     python scripts/plot.py outputs/paper_runs                   # figures into outputs/paper_runs/figures
     python scripts/plot.py outputs/x/multirun --out figs        # any depth; figures into figs/

@@ -21,8 +21,8 @@ ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "plot.py"
 COLUMNS = ["step", "eval/return", "eval/success_rate", "eval/collision_rate", "eval/timeout_rate",
            "eval/fallback_rate", "eval/length", "eval/cv_mean", "eval/cv_p1", "eval/cv_p10", "eval/cv_p90",
-           "eval/cv_p99"]
-ALL = {"fig5_return_success.png", "fig6_cv.png", "fig7_cv_before_collision.png", "fig8_ood.png"}
+           "eval/cv_p99", "eval/q0_mean", "eval/return0_mean", "eval/share_q_above_1"]
+ALL = {"fig5_return_success.png", "fig6_cv.png", "fig7_cv_before_collision.png", "fig8_ood.png", "calibration.png"}
 
 
 def _policy(coll, fb=0.0):
@@ -31,17 +31,17 @@ def _policy(coll, fb=0.0):
             "cv_p90": 0.1, "cv_p99": 0.15}
 
 
-def _write_run(d: Path, agent: str, seed: int, rows: int, evaluation=True, collisions=True):
+def _write_run(d: Path, agent: str, seed: int, rows: int, evaluation=True, collisions=True, calibration=True):
     d.mkdir(parents=True)
     with open(d / "metrics.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(COLUMNS)
+        w.writerow(COLUMNS if calibration else COLUMNS[:-3])
         for i in range(rows):
             # known values: the mean over seeds 0, 1 is 0.1 i + 0.5 (+10 for dqn)
             ret = 0.1 * i + seed + (10 if agent == "dqn" else 0)
             cv = 0.3 / (i + 1)
-            w.writerow([50_000 * i, ret, min(1.0, 0.2 * i), 0.1, 0.0, 0.0, 40 + i,
-                        cv, cv * 0.2, cv * 0.5, cv * 1.5, cv * 2.0])
+            row = [50_000 * i, ret, min(1.0, 0.2 * i), 0.1, 0.0, 0.0, 40 + i, cv, cv * 0.2, cv * 0.5, cv * 1.5, cv * 2.0]
+            w.writerow(row + [0.5 + 0.1 * i, 0.45, 0.02 * i] if calibration else row)
     (d / "train_log.csv").write_text("step,loss\n0,1.0\n")
     if not evaluation:
         return
@@ -130,7 +130,7 @@ def test_missing_evaluation_skips_only_those_figures(tmp_path, capsys):
         for seed in (0, 1):
             _write_run(root / f"{agent}_seed{seed}", agent, seed, rows=4, evaluation=False)
     paths = plot_all(root, tmp_path / "figs")
-    assert {p.name for p in paths} == {"fig5_return_success.png", "fig6_cv.png"}
+    assert {p.name for p in paths} == {"fig5_return_success.png", "fig6_cv.png", "calibration.png"}
     for p in paths:
         _assert_png(p)
     printed = capsys.readouterr().out
@@ -169,8 +169,19 @@ def test_no_collisions_and_dqn_only(tmp_path, capsys):
     root2 = tmp_path / "dqn_only"
     _write_run(root2 / "dqn_seed4", "dqn", 4, rows=3)
     paths = plot_all(root2, tmp_path / "figs2")
-    assert {q.name for q in paths} == {"fig5_return_success.png", "fig8_ood.png"}
+    assert {q.name for q in paths} == {"fig5_return_success.png", "fig8_ood.png", "calibration.png"}
     assert "skipped fig6_cv.png: no rpf runs" in capsys.readouterr().out
+
+
+def test_metrics_without_the_calibration_columns_skip_only_that_figure(tmp_path, capsys):
+    root = tmp_path / "sweep"
+    for agent in ("rpf", "dqn"):
+        _write_run(root / f"{agent}_seed0", agent, 0, rows=4, calibration=False)
+    paths = plot_all(root, tmp_path / "figs")
+    assert {p.name for p in paths} == ALL - {"calibration.png"}
+    assert "skipped calibration.png: no metrics.csv has the calibration columns" in capsys.readouterr().out
+    steps, q0 = seed_matrix(load_sweep(root)["rpf"], "eval/q0_mean")
+    assert not steps.size and q0.shape == (0, 0)
 
 
 def test_empty_folder_is_a_clear_error(tmp_path):

@@ -170,6 +170,7 @@ def test_plot_script_on_a_tiny_run(trained_run, tmp_path):
     proc = _run(["scripts/plot.py", str(trained_run.parent), "--out", str(tmp_path)])
     assert (tmp_path / "fig5_return_success.png").stat().st_size > 1000
     assert (tmp_path / "fig6_cv.png").stat().st_size > 1000
+    assert (tmp_path / "calibration.png").stat().st_size > 1000  # the trainer's metrics.csv has its columns
     assert "fig5_return_success.png" in proc.stdout
 
 
