@@ -397,8 +397,8 @@ def claims_report(out_dir: str | Path, *, beside: dict[str, str | Path] | None =
     ``metrics_<agent>_seed<s>.csv``). Figures only: whether each claim is reproduced is for the reader.
 
     ``beside``: ``{label: folder}`` of other summarised sweeps (e.g. an earlier run of the sweep), each one
-    more column of both tables, headed by its label and scale (a figure beyond the paper that a folder lacks
-    reads ``n/a``).
+    more column of both tables, headed by its label and scale; the rows are ``out_dir``'s (a figure beyond the
+    paper that another folder lacks reads ``n/a`` there).
 
     Raises ``FileNotFoundError`` naming a missing file, ``ValueError`` if a summary lacks RPF or DQN.
     """
