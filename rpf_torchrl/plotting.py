@@ -55,6 +55,9 @@ DECISION_DT = 0.25
 CV_SAFE = 0.2
 #: Resolution of the PNG files.
 DPI = 120
+#: The ``metrics.csv`` columns of :func:`plot_calibration`: the mean Q at the first decision, the return got from
+#: there, the share of decisions with mean Q above 1.
+CALIBRATION_COLUMNS = ("eval/q0_mean", "eval/return0_mean", "eval/share_q_above_1")
 
 AGENT_LABELS = {"rpf": "Ensemble RPF", "dqn": "DQN"}
 AGENT_COLORS = {"rpf": "tab:blue", "dqn": "tab:red"}
@@ -456,18 +459,17 @@ def plot_calibration(sweep: Sweep, out: str | os.PathLike) -> Path:
     ``eval/share_q_above_1`` columns of ``metrics.csv``). A value runaway shows as (a)'s solid line leaving
     the dashed one and (b) rising."""
     fig, (ax_a, ax_b) = _new_figure(2, figsize=(7.0, 6.4))
-    columns = (("eval/q0_mean", ax_a, "-"), ("eval/return0_mean", ax_a, "--"), ("eval/share_q_above_1", ax_b, "-"))
-    max_step, handles = 0.0, []
-    for agent in sweep:
-        steps, _ = seed_matrix(sweep[agent], "eval/q0_mean")
-        max_step = max(max_step, steps.max() if steps.size else 0.0)
+    where = dict(zip(CALIBRATION_COLUMNS, ((ax_a, "-"), (ax_a, "--"), (ax_b, "-"))))  # q0 / return0 / share
+    curves = {a: {col: seed_matrix(runs, col) for col in CALIBRATION_COLUMNS} for a, runs in sweep.items()}
+    max_step = max((s.max() for c in curves.values() for s, _ in c.values() if s.size), default=0.0)
     scale, xlabel = _step_scale(max_step)
-    for i, (agent, runs) in enumerate(sweep.items()):
+    handles = []
+    for i, (agent, by_column) in enumerate(curves.items()):
         c, n = _color(agent, i), 0
-        for column, ax, ls in columns:
-            steps, vals = seed_matrix(runs, column)
+        for column, (steps, vals) in by_column.items():
             if not steps.size:
                 continue
+            ax, ls = where[column]
             n = max(n, vals.shape[0])
             mu, sd = _mean_std(vals)
             ax.plot(steps / scale, mu, ls, color=c)
@@ -525,8 +527,7 @@ def _missing_inputs(sweep: Sweep, name: str) -> str | None:
             return "no run has an evaluation.json with out-of-distribution results"
         return None
     if name == "calibration.png":
-        columns = ("eval/q0_mean", "eval/return0_mean", "eval/share_q_above_1")
-        if not any(seed_matrix(r, c)[0].size for r in sweep.values() for c in columns):
+        if not any(seed_matrix(r, c)[0].size for r in sweep.values() for c in CALIBRATION_COLUMNS):
             return "no metrics.csv has the calibration columns (eval/q0_mean, eval/return0_mean, eval/share_q_above_1)"
         return None
     raise KeyError(name)

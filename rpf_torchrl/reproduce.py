@@ -403,16 +403,19 @@ def claims_report(out_dir: str | Path, *, beside: dict[str, str | Path] | None =
     Raises ``FileNotFoundError`` naming a missing file, ``ValueError`` if a summary lacks RPF or DQN.
     """
     scale, rows, beyond_rows = _claim_rows(out_dir)
-    others = {label: _claim_rows(folder) for label, folder in (beside or {}).items()}
+    others = []  # (label, scale, the five claims' figures, {what: figure} beyond the paper), one per column
+    for label, folder in (beside or {}).items():
+        o_scale, o_rows, o_beyond = _claim_rows(folder)
+        others.append((label, o_scale, [measured for _, _, measured in o_rows], dict(o_beyond)))
     head = (f"| # | the paper (Sect. IV) | measured here ({scale}) |"
-            + "".join(f" {label} ({o[0]}) |" for label, o in others.items())
+            + "".join(f" {label} ({o_scale}) |" for label, o_scale, _, _ in others)
             + "\n|---|---|---|" + "---|" * len(others) + "\n")
-    table = head + "".join(f"| {n} | {claim} | {measured} |" + "".join(f" {o[1][i][2]} |" for o in others.values())
-                           + "\n" for i, (n, claim, measured) in enumerate(rows))
-    beyond_head = ("\n| beyond the paper | measured here |" + "".join(f" {label} |" for label in others)
+    table = head + "".join(f"| {n} | {claim} | {measured} |" + "".join(f" {o[2][i]} |" for o in others) + "\n"
+                           for i, (n, claim, measured) in enumerate(rows))
+    beyond_head = ("\n| beyond the paper | measured here |" + "".join(f" {o[0]} |" for o in others)
                    + "\n|---|---|" + "---|" * len(others) + "\n")
     return table + beyond_head + "".join(
-        f"| {what} | {measured} |" + "".join(f" {dict(o[2]).get(what, 'n/a')} |" for o in others.values()) + "\n"
+        f"| {what} | {measured} |" + "".join(f" {o[3].get(what, 'n/a')} |" for o in others) + "\n"
         for what, measured in beyond_rows)
 
 
