@@ -30,9 +30,7 @@ def main():
              "episodes each, greedy, no criterion).", "",
              "| step | RPF | DQN |", "|---|---|---|"]
     lines += [f"| {step // 1000}k | {cell(data['RPF'], step)} | {cell(data['DQN'], step)} |" for step in steps]
-    rpf, dqn = data["RPF"], data["DQN"]
-    done = [s for s in SEEDS if 3_000_000 in rpf.get(s, {})] == list(SEEDS) and all(
-        3_000_000 in dqn.get(s, {}) for s in SEEDS)
+    done = all(3_000_000 in d.get(s, {}) for d in data.values() for s in SEEDS)
     lines += ["", "Item 4's bars at 3M: every RPF seed with Q > 1 in ≤ 5% of decisions and Q at the first decision "
               "within 0.1 of the return; RPF's mean return above DQN's.", ""]
     if not done:
