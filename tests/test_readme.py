@@ -19,3 +19,56 @@ def test_python_example_runs():
     out = namespace["out"]
     assert out["action"].shape == (8,)
     assert {"cv", "action_cv", "fallback_used"} <= set(out.keys())
+
+
+ROOT = Path(__file__).resolve().parent.parent
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")  # [text](target): the relative links the checker follows
+
+
+def anchors(md: Path) -> set[str]:
+    """The anchors a Markdown file offers: GitHub's heading slugs (lower case, punctuation dropped, spaces to
+    hyphens, "-1", "-2" on repeats) outside code blocks, and explicit ``<a id="...">`` targets."""
+    found, seen, in_code = set(), {}, False
+    for line in md.read_text().splitlines():
+        if line.startswith("```"):
+            in_code = not in_code
+        heading = None if in_code else re.match(r"#+\s+(.*)", line)
+        if heading:
+            slug = re.sub(r"[^\w\- ]", "", heading.group(1).strip().lower()).replace(" ", "-")
+            found.add(slug if slug not in seen else f"{slug}-{seen[slug]}")
+            seen[slug] = seen.get(slug, 0) + 1
+    return found | set(re.findall(r"<a (?:id|name)=\"([^\"]+)\"", md.read_text()))
+
+
+def broken_links(md: Path) -> list[str]:
+    """Every relative link in ``md`` (outside code blocks) whose file does not exist, or whose ``#anchor`` the
+    Markdown file it names does not offer."""
+    text = re.sub(r"```.*?```", "", md.read_text(), flags=re.S)
+    broken = []
+    for target in LINK.findall(text):
+        if re.match(r"[a-z]+:", target):  # https:, mailto:
+            continue
+        path, _, anchor = target.partition("#")
+        linked = (md.parent / path) if path else md
+        if not linked.exists():
+            broken.append(f"{target} (no such file)")
+        elif anchor and linked.suffix == ".md" and anchor not in anchors(linked):
+            broken.append(f"{target} (no such anchor)")
+    return broken
+
+
+def test_the_link_checker_finds_a_missing_file_and_a_missing_anchor(tmp_path):
+    (tmp_path / "other.md").write_text("# A Heading, with `code`\n\n```\n# not a heading\n```\n<a id=\"here\"></a>\n")
+    doc = tmp_path / "doc.md"
+    doc.write_text("[ok](other.md#a-heading-with-code) [ok](other.md#here) [ok](https://example.org/x.md) "
+                   "[gone](missing.md) [bad](other.md#not-a-heading) [self](#nowhere)\n")
+    assert broken_links(doc) == ["missing.md (no such file)", "other.md#not-a-heading (no such anchor)",
+                                 "#nowhere (no such anchor)"]
+
+
+def test_every_relative_link_in_the_docs_resolves():
+    docs = [p for p in ROOT.rglob("*.md")
+            if not any(part.startswith(".") or part in {"node_modules", "site-packages"} for part in p.relative_to(ROOT).parts)]
+    assert ROOT / "README.md" in docs
+    broken = {str(p.relative_to(ROOT)): b for p in docs if (b := broken_links(p))}
+    assert not broken, broken
