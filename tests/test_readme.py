@@ -1,6 +1,9 @@
-"""The README's promises: its first two commands, and its Python example runs as written."""
+"""The README's promises: its first two commands, its Python example runs as written, and every relative link in
+the docs names a file (and heading) a fresh clone has."""
 
 import re
+import shutil
+import subprocess
 from pathlib import Path
 
 README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
@@ -66,9 +69,39 @@ def test_the_link_checker_finds_a_missing_file_and_a_missing_anchor(tmp_path):
                                  "#nowhere (no such anchor)"]
 
 
+def linked_files(md: Path) -> list[Path]:
+    """The files (or folders) that ``md``'s relative links name."""
+    text = re.sub(r"```.*?```", "", md.read_text(), flags=re.S)
+    return [(md.parent / t.partition("#")[0]).resolve() for t in LINK.findall(text)
+            if t.partition("#")[0] and not re.match(r"[a-z]+:", t)]
+
+
+def git_ignored(paths: list[Path]) -> set[Path]:
+    """Those of ``paths`` that git ignores (a fresh clone lacks them); none outside a git checkout."""
+    if not (ROOT / ".git").exists() or shutil.which("git") is None:
+        return set()
+    out = subprocess.run(["git", "check-ignore", "--stdin"], cwd=ROOT, capture_output=True, text=True,
+                         input="\n".join(str(p) for p in paths))
+    return {Path(line).resolve() for line in out.stdout.splitlines()}
+
+
+def docs() -> list[Path]:
+    found = [p for p in ROOT.rglob("*.md") if not any(part.startswith(".") for part in p.relative_to(ROOT).parts)]
+    ignored = git_ignored(found)
+    return [p for p in found if p.resolve() not in ignored]
+
+
 def test_every_relative_link_in_the_docs_resolves():
-    docs = [p for p in ROOT.rglob("*.md")
-            if not any(part.startswith(".") or part in {"node_modules", "site-packages"} for part in p.relative_to(ROOT).parts)]
-    assert ROOT / "README.md" in docs
-    broken = {str(p.relative_to(ROOT)): b for p in docs if (b := broken_links(p))}
+    files = docs()
+    assert ROOT / "README.md" in files
+    broken = {str(p.relative_to(ROOT)): b for p in files if (b := broken_links(p))}
     assert not broken, broken
+
+
+def test_no_doc_links_to_a_file_a_fresh_clone_lacks():
+    """A linked file that exists here but is git-ignored (a local output) would be a broken link on a clone."""
+    files = docs()
+    ignored = git_ignored([t for md in files for t in linked_files(md)])
+    lacking = {str(md.relative_to(ROOT)): gone for md in files
+               if (gone := sorted(str(t.relative_to(ROOT)) for t in linked_files(md) if t in ignored))}
+    assert not lacking, lacking
