@@ -4,9 +4,11 @@ the docs names a file (and heading) a fresh clone has."""
 import re
 import shutil
 import subprocess
+from functools import lru_cache
 from pathlib import Path
 
-README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+ROOT = Path(__file__).resolve().parent.parent
+README = (ROOT / "README.md").read_text()
 
 
 def test_first_two_commands_are_the_main_job_and_the_tests():
@@ -24,38 +26,42 @@ def test_python_example_runs():
     assert {"cv", "action_cv", "fallback_used"} <= set(out.keys())
 
 
-ROOT = Path(__file__).resolve().parent.parent
 LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")  # [text](target): the relative links the checker follows
 
 
-def anchors(md: Path) -> set[str]:
+def prose(md: Path) -> str:
+    """``md``'s text without its fenced code blocks (where neither links nor headings count)."""
+    return re.sub(r"```.*?```", "", md.read_text(), flags=re.S)
+
+
+def relative_links(md: Path) -> list[tuple[str, Path, str]]:
+    """``(target, linked file or folder, anchor)`` for every relative link in ``md``; a bare ``#anchor`` links
+    ``md`` itself. Links with a scheme (https:, mailto:) are left out."""
+    return [(t, (md.parent / path) if path else md, anchor) for t in LINK.findall(prose(md))
+            if not re.match(r"[a-z]+:", t) for path, _, anchor in [t.partition("#")]]
+
+
+@lru_cache(maxsize=None)
+def anchors(md: Path) -> frozenset[str]:
     """The anchors a Markdown file offers: GitHub's heading slugs (lower case, punctuation dropped, spaces to
     hyphens, "-1", "-2" on repeats) outside code blocks, and explicit ``<a id="...">`` targets."""
-    found, seen, in_code = set(), {}, False
-    for line in md.read_text().splitlines():
-        if line.startswith("```"):
-            in_code = not in_code
-        heading = None if in_code else re.match(r"#+\s+(.*)", line)
-        if heading:
-            slug = re.sub(r"[^\w\- ]", "", heading.group(1).strip().lower()).replace(" ", "-")
-            found.add(slug if slug not in seen else f"{slug}-{seen[slug]}")
-            seen[slug] = seen.get(slug, 0) + 1
-    return found | set(re.findall(r"<a (?:id|name)=\"([^\"]+)\"", md.read_text()))
+    text = prose(md)
+    found, seen = set(re.findall(r"<a (?:id|name)=\"([^\"]+)\"", text)), {}
+    for heading in re.findall(r"^#+\s+(.*)$", text, flags=re.M):
+        slug = re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+        found.add(slug if slug not in seen else f"{slug}-{seen[slug]}")
+        seen[slug] = seen.get(slug, 0) + 1
+    return frozenset(found)
 
 
 def broken_links(md: Path) -> list[str]:
     """Every relative link in ``md`` (outside code blocks) whose file does not exist, or whose ``#anchor`` the
     Markdown file it names does not offer."""
-    text = re.sub(r"```.*?```", "", md.read_text(), flags=re.S)
     broken = []
-    for target in LINK.findall(text):
-        if re.match(r"[a-z]+:", target):  # https:, mailto:
-            continue
-        path, _, anchor = target.partition("#")
-        linked = (md.parent / path) if path else md
+    for target, linked, anchor in relative_links(md):
         if not linked.exists():
             broken.append(f"{target} (no such file)")
-        elif anchor and linked.suffix == ".md" and anchor not in anchors(linked):
+        elif anchor and linked.suffix == ".md" and anchor not in anchors(linked.resolve()):
             broken.append(f"{target} (no such anchor)")
     return broken
 
@@ -67,13 +73,6 @@ def test_the_link_checker_finds_a_missing_file_and_a_missing_anchor(tmp_path):
                    "[gone](missing.md) [bad](other.md#not-a-heading) [self](#nowhere)\n")
     assert broken_links(doc) == ["missing.md (no such file)", "other.md#not-a-heading (no such anchor)",
                                  "#nowhere (no such anchor)"]
-
-
-def linked_files(md: Path) -> list[Path]:
-    """The files (or folders) that ``md``'s relative links name."""
-    text = re.sub(r"```.*?```", "", md.read_text(), flags=re.S)
-    return [(md.parent / t.partition("#")[0]).resolve() for t in LINK.findall(text)
-            if t.partition("#")[0] and not re.match(r"[a-z]+:", t)]
 
 
 def git_ignored(paths: list[Path]) -> set[Path]:
@@ -100,8 +99,8 @@ def test_every_relative_link_in_the_docs_resolves():
 
 def test_no_doc_links_to_a_file_a_fresh_clone_lacks():
     """A linked file that exists here but is git-ignored (a local output) would be a broken link on a clone."""
-    files = docs()
-    ignored = git_ignored([t for md in files for t in linked_files(md)])
-    lacking = {str(md.relative_to(ROOT)): gone for md in files
-               if (gone := sorted(str(t.relative_to(ROOT)) for t in linked_files(md) if t in ignored))}
+    linked = {md: [f.resolve() for _, f, _ in relative_links(md) if f != md] for md in docs()}
+    ignored = git_ignored([f for files in linked.values() for f in files])
+    lacking = {str(md.relative_to(ROOT)): gone for md, files in linked.items()
+               if (gone := sorted(str(f.relative_to(ROOT)) for f in files if f in ignored))}
     assert not lacking, lacking
