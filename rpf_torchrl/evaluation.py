@@ -125,16 +125,30 @@ class Episodes:
         """How far the values above 1 (the largest return: only an overestimate exceeds it) go: the share of
         decisions whose mean Q of the recommended action exceeds each of ``levels``, the mean and largest Q among
         those above 1, and, for the decisions taken standing (ego below ``stopped_below`` m/s) and moving, their
-        share and the share of each above 1 (the standing loop is where the runaway grows)."""
+        share and the share of each above 1 (the standing loop is where the runaway grows); and where the decisions
+        above 1 are (``above_1_where``, shares of all decisions, which sum to ``above["1"]``): the goal's own
+        decision (true value 1, so an unbiased estimate is above 1 about half the time, and the argmax over
+        several actions that all reach the goal more often), the one before it (true value γ), and the rest; with
+        ``goal_last_above_1``, the share of the goal's own decisions valued above 1."""
         alive = ~np.isnan(self.cv_TN)
         q, v = self.q_mean_TN[alive], self.ego_speed_TN[alive]
         standing = v < stopped_below
         over = q[q > 1.0]
+        last_TN = np.zeros(alive.shape, dtype=bool)  # the goal's own decision, and the one before it
+        before_TN = np.zeros(alive.shape, dtype=bool)
+        for n in np.flatnonzero(self.goal):
+            t = int(self.length[n]) - 1
+            last_TN[t, n] = True
+            before_TN[t - 1, n] = t >= 1
+        last, before = last_TN[alive], before_TN[alive]
 
         def share(x: np.ndarray) -> float:
             return float(x.mean()) if x.size else float("nan")
 
         return {
+            "above_1_where": {"goal_last": share((q > 1.0) & last), "goal_before_last": share((q > 1.0) & before),
+                              "other": share((q > 1.0) & ~last & ~before)},
+            "goal_last_above_1": share(q[last] > 1.0),
             "above": {f"{lv:g}": share(q > lv) for lv in levels},
             "mean_above_1": float(over.mean()) if over.size else float("nan"),
             "max": float(q.max()) if q.size else float("nan"),

@@ -167,6 +167,25 @@ def test_value_excess_measures_how_far_values_exceed_1_standing_and_moving():
     assert x["standing_share"] == pytest.approx(2 / 5) and x["standing_above_1"] == pytest.approx(1 / 2)
     assert x["moving_above_1"] == pytest.approx(2 / 3)
 
+    assert x["above_1_where"] == {"goal_last": 0.0, "goal_before_last": 0.0, "other": pytest.approx(3 / 5)}
+    assert math.isnan(x["goal_last_above_1"])  # no episode reached the goal
+
+
+def test_value_excess_says_where_the_values_above_1_are():
+    nan = math.nan
+    # goal after 3 decisions (Q 1.2, 1.01, 1.02), goal after 1 (Q 0.98: its goal decision has no decision before
+    # it), a collision after 3 (Q 1.1, 0.5, 1.3: its last decision is no goal decision)
+    eps = _episodes([[0.1, 0.1, 0.1], [0.1, nan, 0.1], [0.1, nan, 0.1]], [[5.0] * 3, [5.0, nan, 5.0], [5.0, nan, 5.0]])
+    eps.goal = np.array([True, True, False])
+    eps.q_mean_TN = np.array([[1.2, 0.98, 1.1], [1.01, nan, 0.5], [1.02, nan, 1.3]])
+    x = eps.value_excess()
+    assert x["above"]["1"] == pytest.approx(5 / 7)
+    w = x["above_1_where"]
+    assert w == {"goal_last": pytest.approx(1 / 7), "goal_before_last": pytest.approx(1 / 7),
+                 "other": pytest.approx(3 / 7)}
+    assert sum(w.values()) == pytest.approx(x["above"]["1"])
+    assert x["goal_last_above_1"] == pytest.approx(1 / 2)  # 1.02 above, 0.98 not
+
 
 def test_cv_by_situation_splits_the_decisions_by_where_the_ego_was():
     nan = math.nan
