@@ -139,7 +139,8 @@ class Episodes:
         for n in np.flatnonzero(self.goal):
             t = int(self.length[n]) - 1
             last_TN[t, n] = True
-            before_TN[t - 1, n] = t >= 1
+            if t >= 1:
+                before_TN[t - 1, n] = True
         last, before = last_TN[alive], before_TN[alive]
 
         def share(x: np.ndarray) -> float:
