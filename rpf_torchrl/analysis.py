@@ -153,10 +153,9 @@ def format_calibration(rows: list[dict[str, Any]]) -> str:
                 + f" of decisions (mean of those above 1 {r['excess']['mean_above_1']:.3f}, max {r['excess']['max']:.3f});"
                 f" standing {r['excess']['standing_share']:.2f} of decisions, {r['excess']['standing_above_1']:.2f} of"
                 f" them above 1 (moving {r['excess']['moving_above_1']:.2f})"
-                + ("; of all decisions above 1: the goal's own {goal_last:.3f}, the one before {goal_before_last:.3f},"
-                   " the rest {other:.3f}".format(**r["excess"]["above_1_where"])
-                   + f" (the goal's own decisions above 1: {r['excess']['goal_last_above_1']:.2f})"
-                   if "above_1_where" in r["excess"] else "") if "excess" in r else "")
+                + "; of all decisions above 1: the goal's own {goal_last:.3f}, the one before {goal_before_last:.3f},"
+                  " the rest {other:.3f}".format(**r["excess"]["above_1_where"])
+                + f" (the goal's own decisions above 1: {r['excess']['goal_last_above_1']:.2f})" if "excess" in r else "")
              + ("; members' own best action not the played one in {disagree_share:.2f} of member-decisions, its Q "
                 "above theirs of the played one by {gap_mean:.4f} on average ({gap_where_disagree:.4f} where they "
                 "differ)".format(**r["member_gaps"]) if "member_gaps" in r else "")

@@ -136,11 +136,8 @@ class Episodes:
         over = q[q > 1.0]
         last_TN = np.zeros(alive.shape, dtype=bool)  # the goal's own decision, and the one before it
         before_TN = np.zeros(alive.shape, dtype=bool)
-        for n in np.flatnonzero(self.goal):
-            t = int(self.length[n]) - 1
-            last_TN[t, n] = True
-            if t >= 1:
-                before_TN[t - 1, n] = True
+        last_TN[self._before_goal(0)] = True
+        before_TN[self._before_goal(1)] = True
         last, before = last_TN[alive], before_TN[alive]
 
         def share(x: np.ndarray) -> float:
@@ -180,13 +177,18 @@ class Episodes:
         other reward (every other reward is ≤ 0, so a Q above it is an overestimate). Episodes shorter than
         ``k + 1`` decisions are left out of ``k``'s mean (``n`` counts the rest)."""
         out: dict[int, dict[str, float]] = {}
-        lengths = self.length.astype(int)
         for k in ks:
-            rows = [n for n in range(lengths.size) if self.goal[n] and lengths[n] - 1 - k >= 0]
-            vals = [self.q_mean_TN[lengths[n] - 1 - k, n] for n in rows]
-            out[int(k)] = {"q_mean": float(np.mean(vals)) if vals else float("nan"),
-                           "gamma_k": float(gamma ** k), "n": len(vals)}
+            vals = self.q_mean_TN[self._before_goal(k)]
+            out[int(k)] = {"q_mean": float(np.mean(vals)) if vals.size else float("nan"),
+                           "gamma_k": float(gamma ** k), "n": int(vals.size)}
         return out
+
+    def _before_goal(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(decision, episode)`` indices into the ``[T, N]`` arrays of the decision ``k`` before the last one
+        (``k = 0``: the decision whose step reached the goal) in each episode that reached the goal and has it."""
+        n = np.flatnonzero(self.goal)
+        t = self.length[n].astype(int) - 1 - int(k)
+        return t[t >= 0], n[t >= 0]
 
     def cv_tail(self, *, top: float = 1.0) -> dict[str, Any]:
         """What makes c_v's top ``top`` % high: the median of |mean| (c_v's denominator) and of the std over

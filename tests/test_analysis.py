@@ -76,6 +76,7 @@ def test_calibration_agrees_with_the_evaluations(sweep):
         assert row["excess"]["above"]["1"] == pytest.approx(row["share_q_above_1"])  # the same decisions
     text = an.format_calibration(rows)
     assert "rpf_seed1 at 300" in text and "mean over 3" in text and "k decisions before the goal" in text and "standing" in text
+    assert "the goal's own" in text
 
 
 def test_waits_account_for_every_time_out_and_decision(sweep):

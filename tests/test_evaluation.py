@@ -166,7 +166,6 @@ def test_value_excess_measures_how_far_values_exceed_1_standing_and_moving():
     assert x["mean_above_1"] == pytest.approx((1.1 + 1.01 + 1.3) / 3) and x["max"] == pytest.approx(1.3)
     assert x["standing_share"] == pytest.approx(2 / 5) and x["standing_above_1"] == pytest.approx(1 / 2)
     assert x["moving_above_1"] == pytest.approx(2 / 3)
-
     assert x["above_1_where"] == {"goal_last": 0.0, "goal_before_last": 0.0, "other": pytest.approx(3 / 5)}
     assert math.isnan(x["goal_last_above_1"])  # no episode reached the goal
 
