@@ -1,7 +1,7 @@
 """The isolation runs of issue 30 beside the claim-1 check, evaluation by evaluation.
 
 Reads each run's per-seed ``metrics.csv`` (copied into ``<run>/rpf_seed<s>/`` here; the check's from
-``../keras_check/``, the torch-init DQN's from the full re-run's ``../torch_rerun/``) and writes ``table.md``: for every evaluation step, each run's range over its seeds of the
+``../keras_check/``, the torch-init DQN's from the full re-run's run 1 ``../torch_rerun/run1/``) and writes ``table.md``: for every evaluation step, each run's range over its seeds of the
 columns the check is judged on (issue 30 item 3), and, at each run's last evaluation, the check's criteria.
 Run from this folder: ``python table.py``.
 """
@@ -22,8 +22,8 @@ RUNS = {  # name: (folder, what differs from the check)
     "ens_target": (HERE / "ens_target", "agent.target_action=ensemble (each member's Double DQN target evaluates "
                    "the argmax of the ensemble's mean online Q at s'; not the paper's)"),
     "DQN (check)": (HERE.parent / "keras_check", "the check's Double DQN baseline (agent=dqn), for comparison"),
-    "DQN (torch)": (HERE.parent / "torch_rerun", "the full re-run's Double DQN on the torch init (agent=dqn "
-                    "agent.network.init=torch; seeds 0–2 of its population of seeds 0–4), for comparison"),
+    "DQN (torch)": (HERE.parent / "torch_rerun" / "run1", "the full re-run's (run 1) Double DQN on the torch init "
+                    "(agent=dqn agent.network.init=torch; seeds 0–2 of its population of seeds 0–4), for comparison"),
 }
 AGENT = {"DQN (check)": "dqn", "DQN (torch)": "dqn"}  # the runs that are not RPF
 BASELINE = {"check": "DQN (check)", "torch_init": "DQN (torch)"}  # RPF run: the DQN on its init (the return bar)

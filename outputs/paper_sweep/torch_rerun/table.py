@@ -3,9 +3,11 @@
 Reads each seed's ``metrics.csv`` (copied into ``<agent>_seed<s>/`` here) and writes ``table.md``: for every
 evaluation step, RPF's and DQN's ranges over the seeds evaluated at that step of the columns the re-run is judged
 on, with the count of seeds, and at each method's last step the item's bars (judged at 3M). The cells are those of
-``../isolation/table.py``. Run from this folder: ``python table.py``.
+``../isolation/table.py``. Run from this folder: ``python table.py`` (this run), ``python table.py run1`` (run 1,
+lost at 2.1M).
 """
 import importlib.util
+import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -22,8 +24,8 @@ def cell(per_seed, step):
     return f"{iso.cell(have, step)} ({len(have)})"
 
 
-def main():
-    data = {"RPF": iso.load(HERE, "rpf", SEEDS), "DQN": iso.load(HERE, "dqn", SEEDS)}
+def main(root: Path = HERE):
+    data = {"RPF": iso.load(root, "rpf", SEEDS), "DQN": iso.load(root, "dqn", SEEDS)}
     steps = sorted({k for v in data.values() for s in v.values() for k in s})
     lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
              "/ mean test return, as ranges over the seeds evaluated at that step (their number in brackets; 100 test "
@@ -45,9 +47,9 @@ def main():
                   f"| Q > 1 ≤ 5% (worst seed) | {100 * above:.1f}% | {yn(above <= 0.05)} |",
                   f"| abs(Q0 − return) ≤ 0.1 (worst seed) | {gap:.3f} | {yn(gap <= 0.1)} |",
                   f"| mean return > DQN's | {ret['RPF']:.3f} vs {ret['DQN']:.3f} | {yn(ret['RPF'] > ret['DQN'])} |"]
-    (HERE / "table.md").write_text("\n".join(lines) + "\n")
+    (root / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
 if __name__ == "__main__":
-    main()
+    main(HERE / sys.argv[1] if len(sys.argv) > 1 else HERE)
