@@ -2,9 +2,14 @@
 # Run 2 of the full re-run (issue 30 item 4): 3M steps x seeds 0-4 x RPF and DQN on the defaults of commit
 # 8d47526 (agent.network.init=torch, training.fused_adam=true), one population of 5 seeds per method, one per core,
 # from a frozen worktree of that commit, outside the work tree.
+# (RUNS, CODE, PY, SNAP and EXTRA, more overrides, may be set in the environment: a tiny trial of this script)
 #   bash run.sh start   # start, or resume from each run's newest checkpoint (training.resume=true)
 #   bash run.sh sync    # copy each seed's metrics.csv and train_log.csv here, then remake table.md
 #   bash run.sh status  # each run's progress line and its seeds' last evaluation step
+#   bash run.sh evaluate-loop &  # evaluate each kept step's agents (reproduce.py evaluate --milestone) once all ten exist
+#   bash run.sh milestone STEP   # the milestone's claims table, summary, figures, fallback, calibration here
+#   bash run.sh split   # once DQN has ended: stop RPF just after its next checkpoint and go on as seeds 0-2 and
+#                       # 3-4 side by side (README "Populations"; bit for bit the population, tested)
 set -e
 COMMIT=8d47526
 RUNS=${RUNS:-/work/runs/full}
@@ -12,24 +17,34 @@ CODE=${CODE:-/work/runs/code_$COMMIT}
 HERE=$(cd "$(dirname "$0")" && pwd)
 REPO=$(git -C "$HERE" rev-parse --show-toplevel)
 PY=${PY:-$REPO/.venv/bin/python}
-SNAP='[500000,1000000,1500000,2000000,2100000,2200000,2300000,2400000,2500000,2600000,2700000,2800000,2900000,3000000]'
+SNAP=${SNAP:-'[500000,1000000,1500000,2000000,2100000,2200000,2300000,2400000,2500000,2600000,2700000,2800000,2900000,3000000]'}
+LAST=$(echo "$SNAP" | tr -d '[]' | tr ',' '\n' | tail -n 1)  # the last kept step: the end of the run
 NAMES="rpf_seeds0-1-2-3-4 dqn_seeds0-1-2-3-4"
+test -d "$RUNS/rpf_seeds3-4" && NAMES="$NAMES rpf_seeds3-4"  # RPF split (below)
 
-start() {  # name agent
-  name=$1; agent=$2
+start() {  # name agent seeds
+  name=$1; agent=$2; seeds=$3
   if pgrep -f "hydra.run.dir=$RUNS/$name\$" >/dev/null; then echo "$name already running"; return; fi
   mkdir -p "$RUNS/$name"
   (cd "$CODE" && PYTHONPATH=$CODE OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 nohup nice -n 5 "$PY" scripts/train.py \
-    experiment=paper agent=$agent 'training.seeds=[0,1,2,3,4]' training.checkpoint_interval=10000 \
-    "training.snapshot_steps=$SNAP" hydra.run.dir=$RUNS/$name >> "$RUNS/$name.log" 2>&1 &)
-  echo "started $name"
+    experiment=paper agent=$agent "training.seeds=[$seeds]" training.checkpoint_interval=${CKPT:-10000} \
+    "training.snapshot_steps=$SNAP" $EXTRA hydra.run.dir=$RUNS/$name >> "$RUNS/$name.log" 2>&1 &)
+  echo "started $name (seeds $seeds)"
+}
+
+latest() {  # the newest checkpoint of every seed folder given, if they all agree, else nothing
+  cat "${@/%//checkpoint/LATEST}" 2>/dev/null | sort -u | awk 'END { if (NR == 1) print }'
 }
 
 case "$1" in
   start)
     test -d "$CODE" || git -C "$REPO" worktree add --detach "$CODE" $COMMIT
-    start rpf_seeds0-1-2-3-4 rpf
-    start dqn_seeds0-1-2-3-4 dqn ;;
+    if test -d "$RUNS/rpf_seeds3-4"; then
+      start rpf_seeds0-1-2-3-4 rpf 0,1,2; start rpf_seeds3-4 rpf 3,4
+    else
+      start rpf_seeds0-1-2-3-4 rpf 0,1,2,3,4
+    fi
+    test -f "$RUNS/dqn_seeds0-1-2-3-4/dqn_seed4/snapshots/$LAST/agent.pt" || start dqn_seeds0-1-2-3-4 dqn 0,1,2,3,4 ;;
   sync)
     for name in $NAMES; do
       for d in "$RUNS/$name"/*_seed*/; do
@@ -45,5 +60,41 @@ case "$1" in
         printf '  %s last evaluation %s\n' "$(basename "$d")" "$(tail -n 1 "$d/metrics.csv" | cut -d, -f1)"
       done
     done ;;
-  *) echo "usage: bash run.sh start|sync|status"; exit 2 ;;
+  split)
+    pop=$RUNS/rpf_seeds0-1-2-3-4
+    pgrep -f "hydra.run.dir=$RUNS/dqn_seeds0-1-2-3-4\$" >/dev/null && { echo "DQN still runs: split once it has ended"; exit 1; }
+    test -d "$pop/rpf_seed4" || { echo "already split"; exit 1; }
+    seeds=("$pop"/rpf_seed{0,1,2,3,4})
+    was=$(latest "${seeds[@]}")
+    until now=$(latest "${seeds[@]}") && [ -n "$now" ] && [ "$now" != "$was" ]; do sleep 5; done
+    pkill -f "hydra.run.dir=$pop\$" || true
+    while pgrep -f "hydra.run.dir=$pop\$" >/dev/null; do sleep 1; done
+    mkdir -p "$RUNS/rpf_seeds3-4" && mv "$pop/rpf_seed3" "$pop/rpf_seed4" "$RUNS/rpf_seeds3-4/"
+    start rpf_seeds0-1-2-3-4 rpf 0,1,2; start rpf_seeds3-4 rpf 3,4
+    echo "split at $(cat "$RUNS/rpf_seeds3-4/rpf_seed4/checkpoint/LATEST")" ;;
+  evaluate-loop)  # in the background beside the runs, at a lower priority; stops when every kept step is evaluated
+    cd "$REPO"
+    while :; do
+      left=0
+      for step in $(echo "$SNAP" | tr -d '[]' | tr ',' ' '); do
+        n=$(ls "$RUNS"/*/*_seed*/snapshots/$step/agent.pt 2>/dev/null | wc -l)
+        e=$(ls "$RUNS"/*/*_seed*/snapshots/$step/evaluation.json 2>/dev/null | wc -l)
+        if [ "$n" -eq 10 ] && [ "$e" -lt 10 ]; then
+          OMP_NUM_THREADS=1 nice -n 10 "$PY" scripts/reproduce.py evaluate --sweep-dir "$RUNS" --milestone $step
+        fi
+        [ "$e" -lt 10 ] && left=1
+      done
+      [ $left -eq 0 ] && break
+      sleep 600
+    done ;;
+  milestone)
+    step=$2; out=$HERE/milestones/$step
+    cd "$REPO"
+    "$PY" scripts/reproduce.py evaluate --sweep-dir "$RUNS" --milestone $step
+    "$PY" scripts/reproduce.py summarize --sweep-dir "$RUNS" --milestone $step --out "$HERE"
+    "$PY" scripts/reproduce.py report --out "$out"
+    "$PY" scripts/reproduce.py fallback "$RUNS" --milestone $step > "$out/fallback.txt"
+    "$PY" scripts/reproduce.py calibration "$RUNS" --milestone $step --json "$out/calibration.json" > "$out/calibration.txt"
+    "$PY" "$HERE/goal_actions.py" "$RUNS"/*/*_seed*/snapshots/$step/agent.pt > "$out/goal_actions.txt" ;;
+  *) echo "usage: bash run.sh start|sync|status|evaluate-loop|milestone STEP"; exit 2 ;;
 esac
