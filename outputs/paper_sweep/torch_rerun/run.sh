@@ -2,7 +2,7 @@
 # Run 2 of the full re-run (issue 30 item 4): 3M steps x seeds 0-4 x RPF and DQN on the defaults of commit
 # 8d47526 (agent.network.init=torch, training.fused_adam=true), one population of 5 seeds per method, one per core,
 # from a frozen worktree of that commit, outside the work tree.
-# (RUNS, CODE, PY, SNAP and EXTRA, more overrides, may be set in the environment: a tiny trial of this script)
+# (RUNS, CODE, REPO, PY, SNAP, CKPT and EXTRA, more overrides, may be set in the environment: a tiny trial of this script)
 #   bash run.sh start   # start, or resume from each run's newest checkpoint (training.resume=true)
 #   bash run.sh sync    # copy each seed's metrics.csv and train_log.csv here, then remake table.md
 #   bash run.sh status  # each run's progress line and its seeds' last evaluation step
@@ -15,7 +15,7 @@ COMMIT=8d47526
 RUNS=${RUNS:-/work/runs/full}
 CODE=${CODE:-/work/runs/code_$COMMIT}
 HERE=$(cd "$(dirname "$0")" && pwd)
-REPO=$(git -C "$HERE" rev-parse --show-toplevel)
+REPO=${REPO:-$(git -C "$HERE" rev-parse --show-toplevel)}
 PY=${PY:-$REPO/.venv/bin/python}
 SNAP=${SNAP:-'[500000,1000000,1500000,2000000,2100000,2200000,2300000,2400000,2500000,2600000,2700000,2800000,2900000,3000000]'}
 LAST=$(echo "$SNAP" | tr -d '[]' | tr ',' '\n' | tail -n 1)  # the last kept step: the end of the run
