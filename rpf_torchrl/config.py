@@ -124,7 +124,7 @@ class TrainingConfig:
 
     total_steps: int = 3_000_000
     num_envs: int = 1
-    steps_per_collect: int = 50
+    steps_per_collect: int = 1
     learning_starts: int = 50_000
     replay_capacity: int = 500_000
     updates_per_step: float = 1.0

@@ -1,5 +1,6 @@
 """Config composition: paper defaults, the dqn variant, and bad values rejected before training."""
 
+import dataclasses
 import math
 import re
 from pathlib import Path
@@ -142,6 +143,20 @@ def test_every_yaml_key_has_a_comment():
 
 def test_config_schema_is_the_dataclass():
     assert isinstance(to_config(compose()), Config)
+
+
+def test_the_schemas_defaults_are_the_default_yamls():
+    """A config built from the dataclasses alone (``Config()``) is the one Hydra composes by default: no default
+    lives in a yaml only."""
+    composed, built = dataclasses.asdict(to_config(compose())), dataclasses.asdict(Config())
+
+    def differences(a, b, path=""):
+        if isinstance(a, dict):
+            return [d for k in a for d in differences(a[k], b[k], f"{path}{k}.")]
+        same = list(a) == list(b) if isinstance(a, (list, tuple)) else a == b
+        return [] if same else [f"{path[:-1]}: yaml {a!r}, schema {b!r}"]
+
+    assert differences(composed, built) == []
 
 
 def test_a_misspelt_experiment_is_refused():
