@@ -55,7 +55,7 @@ case "$1" in
     (cd "$HERE" && "$PY" table.py > /dev/null) ;;
   status)
     for name in $NAMES; do
-      printf '%s: ' "$name"; tail -c 3000 "$RUNS/$name.log" | tr '\r' '\n' | grep 'step/s' | tail -n 1 | cut -c1-100
+      printf '%s: ' "$name"; tail -c 3000 "$RUNS/$name.log" | tr '\r' '\n' | grep -a 'step/s' | tail -n 1 | cut -c1-100
       for d in "$RUNS/$name"/*_seed*/; do
         printf '  %s last evaluation %s\n' "$(basename "$d")" "$(tail -n 1 "$d/metrics.csv" | cut -d, -f1)"
       done
