@@ -47,6 +47,22 @@ def main(root: Path = HERE):
                   f"| Q > 1 ≤ 5% (worst seed) | {100 * above:.1f}% | {yn(above <= 0.05)} |",
                   f"| abs(Q0 − return) ≤ 0.1 (worst seed) | {gap:.3f} | {yn(gap <= 0.1)} |",
                   f"| mean return > DQN's | {ret['RPF']:.3f} vs {ret['DQN']:.3f} | {yn(ret['RPF'] > ret['DQN'])} |"]
+        # each evaluation is 100 episodes, and the share of Q > 1 moves from one to the next: beside the 3M figure,
+        # each seed's mean over the eleven evaluations from 2.5M to 3M
+        late = [k for k in range(2_500_000, 3_000_001, 50_000)]
+        lines += ["", "Per seed at 3M, and in brackets the mean over the evaluations from 2.5M to 3M:", "",
+                  "| seed | RPF: Q > 1 | RPF: Q0 − return | RPF: return | DQN: return |", "|---|---|---|---|---|"]
+        for s in SEEDS:
+            def both(per_seed, value, fmt):  # value: an evaluation's row -> a number
+                late_mean = sum(value(per_seed[s][k]) for k in late if k in per_seed[s]) / sum(
+                    k in per_seed[s] for k in late)
+                return f"{fmt(value(per_seed[s][3_000_000]))} ({fmt(late_mean)})"
+            rpf, dqn = data["RPF"], data["DQN"]
+            lines.append(" | ".join([
+                f"| {s}", both(rpf, lambda r: r["eval/share_q_above_1"], lambda v: f"{100 * v:.1f}%"),
+                both(rpf, lambda r: r["eval/q0_mean"] - r["eval/return0_mean"], lambda v: f"{v:+.3f}"),
+                both(rpf, lambda r: r["eval/return"], lambda v: f"{v:.3f}"),
+                both(dqn, lambda r: r["eval/return"], lambda v: f"{v:.3f}")]) + " |")
     (root / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
