@@ -1,13 +1,15 @@
 #!/bin/bash
-# Run 2 of the full re-run (issue 30 item 4): 3M steps x seeds 0-4 x RPF and DQN on the defaults of commit
-# 8d47526 (agent.network.init=torch, training.fused_adam=true), one population of 5 seeds per method, one per core,
-# from a frozen worktree of that commit, outside the work tree.
+# The full re-run (issue 30 item 4): 3M steps x seeds 0-4 x RPF and DQN on the defaults of commit 8d47526
+# (agent.network.init=torch, training.fused_adam=true), from a frozen worktree of that commit, outside the work tree.
+# Run 2 (start): one population of 5 seeds per method, one per core, RPF split once DQN had ended. Run 3
+# (start-rpf, also its resume): RPF alone as seeds 0-2 and 3-4 from step 0; DQN (start) once RPF has ended.
 # (RUNS, CODE, REPO, PY, SNAP, CKPT and EXTRA, more overrides, may be set in the environment: a tiny trial of this script)
 #   bash run.sh start   # start, or resume from each run's newest checkpoint (training.resume=true)
 #   bash run.sh sync    # copy each seed's metrics.csv and train_log.csv here, then remake table.md
 #   bash run.sh status  # each run's progress line and its seeds' last evaluation step
-#   bash run.sh evaluate-loop &  # evaluate each kept step's agents (reproduce.py evaluate --milestone) once all ten exist
+#   bash run.sh evaluate-loop &  # evaluate each kept step's agents (reproduce.py evaluate --milestone) once every seed has one
 #   bash run.sh milestone STEP   # the milestone's claims table, summary, figures, fallback, calibration here
+#   bash run.sh start-rpf  # RPF alone, split into seeds 0-2 and 3-4 from the start (run 3)
 #   bash run.sh split   # once DQN has ended: stop RPF just after its next checkpoint and go on as seeds 0-2 and
 #                       # 3-4 side by side (README "Populations"; bit for bit the population, tested)
 set -e
@@ -45,6 +47,10 @@ case "$1" in
       start rpf_seeds0-1-2-3-4 rpf 0,1,2,3,4
     fi
     test -f "$RUNS/dqn_seeds0-1-2-3-4/dqn_seed4/snapshots/$LAST/agent.pt" || start dqn_seeds0-1-2-3-4 dqn 0,1,2,3,4 ;;
+  start-rpf)  # run 3: RPF alone, as seeds 0-2 and 3-4 on the two cores from step 0 (DQN afterwards, or run 2's)
+    test -d "$CODE" || git -C "$REPO" worktree add --detach "$CODE" $COMMIT
+    mkdir -p "$RUNS/rpf_seeds3-4"
+    start rpf_seeds0-1-2-3-4 rpf 0,1,2; start rpf_seeds3-4 rpf 3,4 ;;
   sync)
     for name in $NAMES; do
       for d in "$RUNS/$name"/*_seed*/; do
@@ -75,14 +81,14 @@ case "$1" in
   evaluate-loop)  # in the background beside the runs, at a lower priority; stops when every kept step is evaluated
     cd "$REPO"
     while :; do
-      left=0
+      left=0; all=$(ls -d "$RUNS"/*/*_seed*/ | wc -l)  # 10, or 5 while run 3's RPF runs alone
       for step in $(echo "$SNAP" | tr -d '[]' | tr ',' ' '); do
         n=$(ls "$RUNS"/*/*_seed*/snapshots/$step/agent.pt 2>/dev/null | wc -l)
         e=$(ls "$RUNS"/*/*_seed*/snapshots/$step/evaluation.json 2>/dev/null | wc -l)
-        if [ "$n" -eq 10 ] && [ "$e" -lt 10 ]; then
+        if [ "$n" -eq "$all" ] && [ "$e" -lt "$all" ]; then
           OMP_NUM_THREADS=1 nice -n 10 "$PY" scripts/reproduce.py evaluate --sweep-dir "$RUNS" --milestone $step
         fi
-        [ "$e" -lt 10 ] && left=1
+        [ "$e" -lt "$all" ] && left=1
       done
       [ $left -eq 0 ] && break
       sleep 600
@@ -92,9 +98,10 @@ case "$1" in
     cd "$REPO"
     "$PY" scripts/reproduce.py evaluate --sweep-dir "$RUNS" --milestone $step
     "$PY" scripts/reproduce.py summarize --sweep-dir "$RUNS" --milestone $step --out "$HERE"
-    "$PY" scripts/reproduce.py report --out "$out"
+    if ls -d "$RUNS"/dqn_*/dqn_seed*/ > /dev/null 2>&1; then "$PY" scripts/reproduce.py report --out "$out"
+    else echo "no claims table at $step: it needs DQN's agents too (run 3's RPF runs alone)"; fi
     "$PY" scripts/reproduce.py fallback "$RUNS" --milestone $step > "$out/fallback.txt"
     "$PY" scripts/reproduce.py calibration "$RUNS" --milestone $step --json "$out/calibration.json" > "$out/calibration.txt"
     "$PY" "$HERE/goal_actions.py" "$RUNS"/*/*_seed*/snapshots/$step/agent.pt > "$out/goal_actions.txt" ;;
-  *) echo "usage: bash run.sh start|sync|status|evaluate-loop|milestone STEP"; exit 2 ;;
+  *) echo "usage: bash run.sh start|start-rpf|sync|status|evaluate-loop|milestone STEP"; exit 2 ;;
 esac

@@ -3,8 +3,8 @@
 Reads each seed's ``metrics.csv`` (copied into ``<agent>_seed<s>/`` here) and writes ``table.md``: for every
 evaluation step, RPF's and DQN's ranges over the seeds evaluated at that step of the columns the re-run is judged
 on, with the count of seeds, and at each method's last step the item's bars (judged at 3M). The cells are those of
-``../isolation/table.py``. Run from this folder: ``python table.py`` (this run), ``python table.py run1`` (run 1,
-lost at 2.1M).
+``../isolation/table.py``. Run from this folder: ``python table.py`` (this run, run 3), ``python table.py run1`` (run 1,
+lost at 2.1M), ``python table.py run2`` (run 2, lost at RPF 1.8M after DQN's 3M).
 """
 import importlib.util
 import sys
@@ -25,12 +25,17 @@ def cell(per_seed, step):
 
 
 def main(root: Path = HERE):
-    data = {"RPF": iso.load(root, "rpf", SEEDS), "DQN": iso.load(root, "dqn", SEEDS)}
+    # run 3 trains RPF first, on both cores; until its own DQN runs, DQN's column is run 2's (the same commit and
+    # config, evaluated on the same test episodes), and the table says so
+    dqn_root = root if any(root.glob("dqn_seed*/metrics.csv")) or root != HERE else HERE / "run2"
+    data = {"RPF": iso.load(root, "rpf", SEEDS), "DQN": iso.load(dqn_root, "dqn", SEEDS)}
     steps = sorted({k for v in data.values() for s in v.values() for k in s})
     lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
              "/ mean test return, as ranges over the seeds evaluated at that step (their number in brackets; 100 test "
              "episodes each, greedy, no criterion).", "",
              "| step | RPF | DQN |", "|---|---|---|"]
+    if dqn_root != root:
+        lines[1:1] = ["", f"DQN: run 2's five seeds ({dqn_root.name}/, the same commit and config)."]
     lines += [f"| {step // 1000}k | {cell(data['RPF'], step)} | {cell(data['DQN'], step)} |" for step in steps]
     done = all(3_000_000 in d.get(s, {}) for d in data.values() for s in SEEDS)
     lines += ["", "Item 4's bars at 3M: every RPF seed with Q > 1 in ≤ 5% of decisions and Q at the first decision "
