@@ -5,7 +5,7 @@
 # (start-rpf, also its resume): RPF alone as seeds 0-2 and 3-4 from step 0; DQN (start) once RPF has ended.
 # (RUNS, CODE, REPO, PY, SNAP, CKPT and EXTRA, more overrides, may be set in the environment: a tiny trial of this script)
 #   bash run.sh start   # start, or resume from each run's newest checkpoint (training.resume=true)
-#   bash run.sh sync    # copy each seed's metrics.csv and train_log.csv here, then remake table.md
+#   bash run.sh sync    # copy each seed's metrics.csv, train_log.csv and kept agents' evaluations here; remake table.md
 #   bash run.sh status  # each run's progress line and its seeds' last evaluation step
 #   bash run.sh evaluate-loop &  # evaluate each kept step's agents (reproduce.py evaluate --milestone) once every seed has one
 #   bash run.sh milestone STEP   # the milestone's claims table, summary, figures, fallback, calibration here
@@ -53,14 +53,20 @@ case "$1" in
     start rpf_seeds0-1-2-3-4 rpf 0,1,2; start rpf_seeds3-4 rpf 3,4 ;;
   sync)
     for name in $NAMES; do
+      test -d "$RUNS/$name" || continue  # run 3: no DQN until RPF has ended
       for d in "$RUNS/$name"/*_seed*/; do
         s=$(basename "$d"); mkdir -p "$HERE/$s"
         for f in metrics.csv train_log.csv; do test -f "$d/$f" && cp "$d/$f" "$HERE/$s/"; done
+        for e in "$d"/snapshots/*/evaluation.json; do  # each kept agent's evaluation, so that a lost machine keeps it
+          test -f "$e" || continue; k=$(basename "$(dirname "$e")"); mkdir -p "$HERE/$s/evaluations"
+          cp "$e" "$HERE/$s/evaluations/$k.json"
+        done
       done
     done
     (cd "$HERE" && "$PY" table.py > /dev/null) ;;
   status)
     for name in $NAMES; do
+      test -f "$RUNS/$name.log" || continue
       printf '%s: ' "$name"; tail -c 3000 "$RUNS/$name.log" | tr '\r' '\n' | grep -a 'step/s' | tail -n 1 | cut -c1-100
       for d in "$RUNS/$name"/*_seed*/; do
         printf '  %s last evaluation %s\n' "$(basename "$d")" "$(tail -n 1 "$d/metrics.csv" | cut -d, -f1)"
