@@ -9,7 +9,8 @@
 #   bash run.sh status  # each run's progress line and its seeds' last evaluation step
 #   bash run.sh evaluate-loop &  # evaluate each kept step's agents (reproduce.py evaluate --milestone) once every seed has one
 #   bash run.sh milestone STEP   # the milestone's claims table, summary, figures, fallback, calibration here
-#   bash run.sh start-rpf  # RPF alone, split into seeds 0-2 and 3-4 from the start (run 3)
+#   bash run.sh start-rpf  # run 3: RPF alone, split into seeds 0-2 and 3-4 from the start (a run that has ended is
+#                          # not restarted); start-dqn: DQN, once RPF 3-4 have ended
 #   bash run.sh split   # once DQN has ended: stop RPF just after its next checkpoint and go on as seeds 0-2 and
 #                       # 3-4 side by side (README "Populations"; bit for bit the population, tested)
 set -e
@@ -27,6 +28,10 @@ test -d "$RUNS/rpf_seeds3-4" && NAMES="$NAMES rpf_seeds3-4"  # RPF split (below)
 start() {  # name agent seeds
   name=$1; agent=$2; seeds=$3
   if pgrep -f "hydra.run.dir=$RUNS/$name\$" >/dev/null; then echo "$name already running"; return; fi
+  seeds_in=("$RUNS/$name"/*_seed*)
+  if [ -d "${seeds_in[0]}" ] && [ "$(latest "${seeds_in[@]}")" = "$(printf 'step_%012d' "$LAST")" ]; then
+    echo "$name has ended (its checkpoints are at step $LAST)"; return
+  fi
   mkdir -p "$RUNS/$name"
   (cd "$CODE" && PYTHONPATH=$CODE OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 nohup nice -n 5 "$PY" scripts/train.py \
     experiment=paper agent=$agent "training.seeds=[$seeds]" training.checkpoint_interval=${CKPT:-10000} \
@@ -51,6 +56,9 @@ case "$1" in
     test -d "$CODE" || git -C "$REPO" worktree add --detach "$CODE" $COMMIT
     mkdir -p "$RUNS/rpf_seeds3-4"
     start rpf_seeds0-1-2-3-4 rpf 0,1,2; start rpf_seeds3-4 rpf 3,4 ;;
+  start-dqn)  # run 3: DQN's five seeds, once a core is free (RPF 3-4 end some 2 h before RPF 0-2), also its resume
+    test -d "$CODE" || git -C "$REPO" worktree add --detach "$CODE" $COMMIT
+    start dqn_seeds0-1-2-3-4 dqn 0,1,2,3,4 ;;
   sync)
     for name in $NAMES; do
       test -d "$RUNS/$name" || continue  # run 3: no DQN until RPF has ended
@@ -109,5 +117,5 @@ case "$1" in
     "$PY" scripts/reproduce.py fallback "$RUNS" --milestone $step > "$out/fallback.txt"
     "$PY" scripts/reproduce.py calibration "$RUNS" --milestone $step --json "$out/calibration.json" > "$out/calibration.txt"
     "$PY" "$HERE/goal_actions.py" "$RUNS"/*/*_seed*/snapshots/$step/agent.pt > "$out/goal_actions.txt" ;;
-  *) echo "usage: bash run.sh start|start-rpf|sync|status|evaluate-loop|milestone STEP"; exit 2 ;;
+  *) echo "usage: bash run.sh start|start-rpf|start-dqn|sync|status|evaluate-loop|milestone STEP"; exit 2 ;;
 esac
