@@ -24,6 +24,25 @@ def cell(per_seed, step):
     return f"{iso.cell(have, step)} ({len(have)})"
 
 
+def same_as(root: Path, other: Path, agent: str) -> str:
+    """How far ``root``'s runs of ``agent`` repeat ``other``'s, over the evaluations both have: run 3 trains as run 2
+    did (the same commit, config and seeds), so up to where run 2 was lost its numbers should be run 2's."""
+    mine, theirs = iso.load(root, agent, SEEDS), iso.load(other, agent, SEEDS)
+    n, differ, most = 0, {}, 0.0
+    for s in mine:
+        for step in sorted(set(mine[s]) & set(theirs.get(s, {}))):
+            n += 1
+            for k, v in mine[s][step].items():
+                if v != theirs[s][step][k]:
+                    differ[k] = differ.get(k, 0) + 1
+                    most = max(most, abs(v - theirs[s][step][k]))
+    shared = max((step for s in mine for step in set(mine[s]) & set(theirs.get(s, {}))), default=0)
+    what = ("every column equal" if not differ else
+            "; ".join(f"{k} differs in {c}" for k, c in sorted(differ.items())) + f" (by at most {most:.2g})")
+    return (f"{agent.upper()} against {other.name}/, over the {n} evaluations both have (to {shared // 1000}k): "
+            f"{what}.")
+
+
 def main(root: Path = HERE):
     # run 3 trains RPF first, on both cores; until its own DQN runs, DQN's column is run 2's (the same commit and
     # config, evaluated on the same test episodes), and the table says so
@@ -35,7 +54,8 @@ def main(root: Path = HERE):
              "episodes each, greedy, no criterion).", "",
              "| step | RPF | DQN |", "|---|---|---|"]
     if dqn_root != root:
-        lines[1:1] = ["", f"DQN: run 2's five seeds ({dqn_root.name}/, the same commit and config)."]
+        lines[1:1] = ["", f"DQN: run 2's five seeds ({dqn_root.name}/, the same commit and config).", "",
+                      same_as(root, HERE / "run2", "rpf")]
     lines += [f"| {step // 1000}k | {cell(data['RPF'], step)} | {cell(data['DQN'], step)} |" for step in steps]
     done = all(3_000_000 in d.get(s, {}) for d in data.values() for s in SEEDS)
     lines += ["", "Item 4's bars at 3M: every RPF seed with Q > 1 in ≤ 5% of decisions and Q at the first decision "
