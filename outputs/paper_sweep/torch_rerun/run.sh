@@ -10,7 +10,8 @@
 #   bash run.sh evaluate-loop &  # evaluate each kept step's agents (reproduce.py evaluate --milestone) once every seed has one
 #   bash run.sh milestone STEP   # the milestone's claims table, summary, figures, fallback, calibration here
 #   bash run.sh start-rpf  # run 3: RPF alone, split into seeds 0-2 and 3-4 from the start (a run that has ended is
-#                          # not restarted); start-dqn: DQN, once RPF 3-4 have ended
+#                          # not restarted); start-dqn [SEEDS]: DQN's population of SEEDS (default 0,1,2,3,4),
+#                          # on the core that an RPF run that has ended frees (run 3: 3,4 then 0,1,2)
 #   bash run.sh split   # once DQN has ended: stop RPF just after its next checkpoint and go on as seeds 0-2 and
 #                       # 3-4 side by side (README "Populations"; bit for bit the population, tested)
 set -e
@@ -22,8 +23,7 @@ REPO=${REPO:-$(git -C "$HERE" rev-parse --show-toplevel)}
 PY=${PY:-$REPO/.venv/bin/python}
 SNAP=${SNAP:-'[500000,1000000,1500000,2000000,2100000,2200000,2300000,2400000,2500000,2600000,2700000,2800000,2900000,3000000]'}
 LAST=$(echo "$SNAP" | tr -d '[]' | tr ',' '\n' | tail -n 1)  # the last kept step: the end of the run
-NAMES="rpf_seeds0-1-2-3-4 dqn_seeds0-1-2-3-4"
-test -d "$RUNS/rpf_seeds3-4" && NAMES="$NAMES rpf_seeds3-4"  # RPF split (below)
+NAMES=$(for d in "$RUNS"/*_seeds*/; do test -d "$d" && basename "$d"; done)  # every run folder (a population each)
 
 start() {  # name agent seeds
   name=$1; agent=$2; seeds=$3
@@ -56,13 +56,14 @@ case "$1" in
     test -d "$CODE" || git -C "$REPO" worktree add --detach "$CODE" $COMMIT
     mkdir -p "$RUNS/rpf_seeds3-4"
     start rpf_seeds0-1-2-3-4 rpf 0,1,2; start rpf_seeds3-4 rpf 3,4 ;;
-  start-dqn)  # run 3: DQN's five seeds, once a core is free (RPF 3-4 end some 2 h before RPF 0-2), also its resume
+  start-dqn)  # run 3: DQN, a population of the seeds given (default 0,1,2,3,4) on a free core, also its resume
+    seeds=${2:-0,1,2,3,4}
     test -d "$CODE" || git -C "$REPO" worktree add --detach "$CODE" $COMMIT
-    start dqn_seeds0-1-2-3-4 dqn 0,1,2,3,4 ;;
+    start "dqn_seeds${seeds//,/-}" dqn "$seeds" ;;
   sync)
     for name in $NAMES; do
-      test -d "$RUNS/$name" || continue  # run 3: no DQN until RPF has ended
       for d in "$RUNS/$name"/*_seed*/; do
+        test -d "$d" || continue  # a run just started: no seed folder yet
         s=$(basename "$d"); mkdir -p "$HERE/$s"
         for f in metrics.csv train_log.csv; do test -f "$d/$f" && cp "$d/$f" "$HERE/$s/"; done
         for e in "$d"/snapshots/*/evaluation.json; do  # each kept agent's evaluation, so that a lost machine keeps it
@@ -74,9 +75,9 @@ case "$1" in
     (cd "$HERE" && "$PY" table.py > /dev/null) ;;
   status)
     for name in $NAMES; do
-      test -f "$RUNS/$name.log" || continue
-      printf '%s: ' "$name"; tail -c 3000 "$RUNS/$name.log" | tr '\r' '\n' | grep -a 'step/s' | tail -n 1 | cut -c1-100
+      printf '%s: ' "$name"; tail -c 3000 "$RUNS/$name.log" 2>/dev/null | tr '\r' '\n' | grep -a 'step/s' | tail -n 1 | cut -c1-100
       for d in "$RUNS/$name"/*_seed*/; do
+        test -f "$d/metrics.csv" || continue
         printf '  %s last evaluation %s\n' "$(basename "$d")" "$(tail -n 1 "$d/metrics.csv" | cut -d, -f1)"
       done
     done ;;
