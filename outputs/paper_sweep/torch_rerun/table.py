@@ -53,9 +53,10 @@ def main(root: Path = HERE):
              "/ mean test return, as ranges over the seeds evaluated at that step (their number in brackets; 100 test "
              "episodes each, greedy, no criterion).", "",
              "| step | RPF | DQN |", "|---|---|---|"]
-    if dqn_root != root:
-        lines[1:1] = ["", f"DQN: run 2's five seeds ({dqn_root.name}/, the same commit and config).", "",
-                      same_as(root, HERE / "run2", "rpf")]
+    if root == HERE:  # run 3: how far it repeats run 2, and where DQN's column comes from
+        lines[1:1] = ["", same_as(root, HERE / "run2", "rpf")] + (
+            ["", same_as(root, HERE / "run2", "dqn")] if dqn_root == root else
+            ["", f"DQN: run 2's five seeds ({dqn_root.name}/, the same commit and config)."])
     lines += [f"| {step // 1000}k | {cell(data['RPF'], step)} | {cell(data['DQN'], step)} |" for step in steps]
     done = all(3_000_000 in d.get(s, {}) for d in data.values() for s in SEEDS)
     lines += ["", "Item 4's bars at 3M: every RPF seed with Q > 1 in ≤ 5% of decisions and Q at the first decision "
