@@ -2,12 +2,12 @@
 # The full re-run (issue 30 item 4): 3M steps x seeds 0-4 x RPF and DQN on the defaults of commit 8d47526
 # (agent.network.init=torch, training.fused_adam=true), from a frozen worktree of that commit, outside the work tree.
 # Run 2 (start): one population of 5 seeds per method, one per core, RPF split once DQN had ended. Run 3
-# (start-rpf, also its resume): RPF alone as seeds 0-2 and 3-4 from step 0; DQN (start) once RPF has ended.
+# (start-rpf, also its resume): RPF alone as seeds 0-2 and 3-4 from step 0; DQN (start-dqn) on the cores RPF frees.
 # (RUNS, CODE, REPO, PY, SNAP, CKPT and EXTRA, more overrides, may be set in the environment: a tiny trial of this script)
 #   bash run.sh start   # start, or resume from each run's newest checkpoint (training.resume=true)
 #   bash run.sh sync    # copy each seed's metrics.csv, train_log.csv and kept agents' evaluations here; remake table.md
 #   bash run.sh status  # each run's progress line and its seeds' last evaluation step
-#   bash run.sh evaluate-loop &  # evaluate each kept step's agents (reproduce.py evaluate --milestone) once every seed has one
+#   bash run.sh evaluate-loop &  # evaluate each kept agent (reproduce.py evaluate --milestone) as it appears
 #   bash run.sh milestone STEP   # the milestone's claims table, summary, figures, fallback, calibration here
 #   bash run.sh start-rpf  # run 3: RPF alone, split into seeds 0-2 and 3-4 from the start (a run that has ended is
 #                          # not restarted); start-dqn [SEEDS]: DQN's population of SEEDS (default 0,1,2,3,4),
@@ -96,11 +96,11 @@ case "$1" in
   evaluate-loop)  # in the background beside the runs, at a lower priority; stops when every kept step is evaluated
     cd "$REPO"
     while :; do
-      left=0; all=$(ls -d "$RUNS"/*/*_seed*/ | wc -l)  # 10, or 5 while run 3's RPF runs alone
+      left=0; all=$(ls -d "$RUNS"/*/*_seed*/ | wc -l)  # the seeds there are: 10, or fewer while run 3's DQN waits
       for step in $(echo "$SNAP" | tr -d '[]' | tr ',' ' '); do
         n=$(ls "$RUNS"/*/*_seed*/snapshots/$step/agent.pt 2>/dev/null | wc -l)
         e=$(ls "$RUNS"/*/*_seed*/snapshots/$step/evaluation.json 2>/dev/null | wc -l)
-        if [ "$n" -eq "$all" ] && [ "$e" -lt "$all" ]; then
+        if [ "$e" -lt "$n" ]; then  # a kept agent not yet evaluated (evaluate skips those that are)
           OMP_NUM_THREADS=1 nice -n 10 "$PY" scripts/reproduce.py evaluate --sweep-dir "$RUNS" --milestone $step
         fi
         [ "$e" -lt "$all" ] && left=1
