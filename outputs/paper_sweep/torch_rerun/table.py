@@ -28,15 +28,14 @@ def same_as(root: Path, other: Path, agent: str) -> str:
     """How far ``root``'s runs of ``agent`` repeat ``other``'s, over the evaluations both have: run 3 trains as run 2
     did (the same commit, config and seeds), so up to where run 2 was lost its numbers should be run 2's."""
     mine, theirs = iso.load(root, agent, SEEDS), iso.load(other, agent, SEEDS)
-    n, differ, most = 0, {}, 0.0
+    n, differ, most, shared = 0, {}, 0.0, 0
     for s in mine:
         for step in sorted(set(mine[s]) & set(theirs.get(s, {}))):
-            n += 1
+            n, shared = n + 1, max(shared, step)
             for k, v in mine[s][step].items():
                 if v != theirs[s][step][k]:
                     differ[k] = differ.get(k, 0) + 1
                     most = max(most, abs(v - theirs[s][step][k]))
-    shared = max((step for s in mine for step in set(mine[s]) & set(theirs.get(s, {}))), default=0)
     what = ("every column equal" if not differ else
             "; ".join(f"{k} differs in {c}" for k, c in sorted(differ.items())) + f" (by at most {most:.2g})")
     return (f"{agent.upper()} against {other.name}/, over the {n} evaluations both have (to {shared // 1000}k): "
