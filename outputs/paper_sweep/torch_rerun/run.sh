@@ -11,7 +11,9 @@
 #   bash run.sh milestone STEP   # the milestone's claims table, summary, figures, fallback, calibration here
 #   bash run.sh start-rpf  # run 3: RPF alone, split into seeds 0-2 and 3-4 from the start (a run that has ended is
 #                          # not restarted); start-dqn [SEEDS]: DQN's population of SEEDS (default 0,1,2,3,4),
-#                          # on the core that an RPF run that has ended frees (run 3: 3,4 then 0,1,2)
+#                          # on the core that a run that has ended frees (run 3: 3,4, then 0,1, then 2)
+#   bash run.sh after RUN SEEDS &  # wait for the run folder RUN (e.g. rpf_seeds0-1-2-3-4) to stop; if all its seeds
+#                                  # are at the last kept step, start-dqn SEEDS (run it from a copy, as evaluate-loop)
 #   bash run.sh split   # once DQN has ended: stop RPF just after its next checkpoint and go on as seeds 0-2 and
 #                       # 3-4 side by side (README "Populations"; bit for bit the population, tested)
 set -e
@@ -60,6 +62,14 @@ case "$1" in
     seeds=${2:-0,1,2,3,4}
     test -d "$CODE" || git -C "$REPO" worktree add --detach "$CODE" $COMMIT
     start "dqn_seeds${seeds//,/-}" dqn "$seeds" ;;
+  after)  # RUN SEEDS: start-dqn SEEDS on the core that RUN frees once it has ended at the last kept step
+    run=$2; seeds=$3
+    test -n "$seeds" || { echo "usage: bash run.sh after RUN SEEDS"; exit 2; }
+    while pgrep -f "hydra.run.dir=$RUNS/$run\$" >/dev/null; do sleep 30; done
+    seeds_in=("$RUNS/$run"/*_seed*)
+    if [ "$(latest "${seeds_in[@]}")" = "$(printf 'step_%012d' "$LAST")" ]; then
+      date; bash "$0" start-dqn "$seeds"
+    else echo "$run stopped before step $LAST: $(latest "${seeds_in[@]}")"; exit 1; fi ;;
   sync)
     for name in $NAMES; do
       for d in "$RUNS/$name"/*_seed*/; do
@@ -118,5 +128,5 @@ case "$1" in
     "$PY" scripts/reproduce.py fallback "$RUNS" --milestone $step > "$out/fallback.txt"
     "$PY" scripts/reproduce.py calibration "$RUNS" --milestone $step --json "$out/calibration.json" > "$out/calibration.txt"
     "$PY" "$HERE/goal_actions.py" "$RUNS"/*/*_seed*/snapshots/$step/agent.pt > "$out/goal_actions.txt" ;;
-  *) echo "usage: bash run.sh start|start-rpf|start-dqn|sync|status|evaluate-loop|milestone STEP"; exit 2 ;;
+  *) echo "usage: bash run.sh start|start-rpf|start-dqn|after RUN SEEDS|sync|status|evaluate-loop|milestone STEP"; exit 2 ;;
 esac

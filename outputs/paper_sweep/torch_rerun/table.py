@@ -47,16 +47,21 @@ def main(root: Path = HERE):
     # config, evaluated on the same test episodes), and the table says so
     dqn_root = root if any(root.glob("dqn_seed*/metrics.csv")) or root != HERE else HERE / "run2"
     data = {"RPF": iso.load(root, "rpf", SEEDS), "DQN": iso.load(dqn_root, "dqn", SEEDS)}
-    steps = sorted({k for v in data.values() for s in v.values() for k in s})
+    # while run 3's own DQN is short of 3M, run 2's DQN stands beside it (the comparison until then)
+    run2_dqn = (iso.load(HERE / "run2", "dqn", SEEDS) if dqn_root == root == HERE and not all(
+        3_000_000 in data["DQN"].get(s, {}) for s in SEEDS) else None)
+    cols = list(data) + (["DQN (run 2)"] if run2_dqn else [])
+    shown = dict(data, **({"DQN (run 2)": run2_dqn} if run2_dqn else {}))
+    steps = sorted({k for v in shown.values() for s in v.values() for k in s})
     lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
              "/ mean test return, as ranges over the seeds evaluated at that step (their number in brackets; 100 test "
              "episodes each, greedy, no criterion).", "",
-             "| step | RPF | DQN |", "|---|---|---|"]
+             "| step | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     if root == HERE:  # run 3: how far it repeats run 2, and where DQN's column comes from
         lines[1:1] = ["", same_as(root, HERE / "run2", "rpf")] + (
             ["", same_as(root, HERE / "run2", "dqn")] if dqn_root == root else
             ["", f"DQN: run 2's five seeds ({dqn_root.name}/, the same commit and config)."])
-    lines += [f"| {step // 1000}k | {cell(data['RPF'], step)} | {cell(data['DQN'], step)} |" for step in steps]
+    lines += ["| " + " | ".join([f"{step // 1000}k"] + [cell(shown[c], step) for c in cols]) + " |" for step in steps]
     done = all(3_000_000 in d.get(s, {}) for d in data.values() for s in SEEDS)
     lines += ["", "Item 4's bars at 3M: every RPF seed with Q > 1 in ≤ 5% of decisions and Q at the first decision "
               "within 0.1 of the return; RPF's mean return above DQN's.", ""]
