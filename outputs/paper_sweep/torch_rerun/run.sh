@@ -14,6 +14,9 @@
 #                          # on the core that a run that has ended frees (run 3: 3,4, then 0,1, then 2)
 #   bash run.sh after RUN SEEDS &  # wait for the run folder RUN (e.g. rpf_seeds0-1-2-3-4) to stop; if all its seeds
 #                                  # are at the last kept step, start-dqn SEEDS (run it from a copy, as evaluate-loop)
+#   bash run.sh finalize  # once all ten runs are at 3M: FINALIZE.md's mechanical steps (the 3M milestone, the old
+#                         # outputs/paper kept as outputs/paper_sweep/xavier_normal_3M, the new outputs/paper and its
+#                         # analyses); the README's, the links and the tests are left to do by hand (it says which)
 #   bash run.sh split   # once DQN has ended: stop RPF just after its next checkpoint and go on as seeds 0-2 and
 #                       # 3-4 side by side (README "Populations"; bit for bit the population, tested)
 set -e
@@ -128,5 +131,27 @@ case "$1" in
     "$PY" scripts/reproduce.py fallback "$RUNS" --milestone $step > "$out/fallback.txt"
     "$PY" scripts/reproduce.py calibration "$RUNS" --milestone $step --json "$out/calibration.json" > "$out/calibration.txt"
     "$PY" "$HERE/goal_actions.py" "$RUNS"/*/*_seed*/snapshots/$step/agent.pt > "$out/goal_actions.txt" ;;
-  *) echo "usage: bash run.sh start|start-rpf|start-dqn|after RUN SEEDS|sync|status|evaluate-loop|milestone STEP"; exit 2 ;;
+  finalize)
+    cd "$REPO"
+    for name in $NAMES; do
+      seeds_in=("$RUNS/$name"/*_seed*)
+      [ "$(latest "${seeds_in[@]}")" = "$(printf 'step_%012d' "$LAST")" ] || { echo "$name is not at $LAST"; exit 1; }
+    done
+    [ "$(ls -d "$RUNS"/*/*_seed*/ | wc -l)" -eq 10 ] || { echo "not ten seed folders in $RUNS"; exit 1; }
+    bash "$HERE/run.sh" sync
+    test -f "$HERE/milestones/$LAST/claims.md" || bash "$HERE/run.sh" milestone $LAST
+    old=outputs/paper_sweep/xavier_normal_3M
+    if ! test -d $old; then  # the xavier_normal sweep's 3M results, kept; benchmarks.md stays in outputs/paper
+      git mv outputs/paper $old && mkdir -p outputs/paper && git mv $old/benchmarks.md outputs/paper/
+    fi
+    "$PY" scripts/reproduce.py evaluate --sweep-dir "$RUNS" --min-step $LAST
+    "$PY" scripts/reproduce.py summarize --sweep-dir "$RUNS" --out outputs/paper --min-step $LAST
+    "$PY" scripts/reproduce.py report --out outputs/paper --beside "xavier_normal=$old"
+    "$PY" scripts/reproduce.py stop-rule "$RUNS" --json outputs/paper/stop_point.json > outputs/paper/stop_point.txt
+    "$PY" scripts/reproduce.py fallback outputs/paper/evaluations > outputs/paper/fallback.txt
+    "$PY" scripts/reproduce.py calibration "$RUNS" --json outputs/paper/calibration.json > outputs/paper/calibration.txt
+    "$PY" "$HERE/goal_actions.py" "$RUNS"/*/*_seed*/agent.pt > outputs/paper/goal_actions.txt
+    echo "left to do by hand (FINALIZE.md 4-6): outputs/paper/README.md, the README claims table, the links into"
+    echo "the old folder (grep -rn 'outputs/paper/' README.md outputs rpf_torchrl tests), make test" ;;
+  *) echo "usage: bash run.sh start|start-rpf|start-dqn|after RUN SEEDS|sync|status|evaluate-loop|milestone STEP|finalize"; exit 2 ;;
 esac
