@@ -21,12 +21,13 @@ from rpf_torchrl.analysis import agent_files, value_calibration
 
 def rows_at(step: int, runs: list[Path], out: Path) -> list[dict]:
     cache = out / f"{step}.json"
-    have = [r for r in runs if any(r.glob(f"rpf_seed*/snapshots/{step}/agent.pt"))]
+    agents = {r: list(r.glob(f"rpf_seed*/snapshots/{step}/agent.pt")) for r in runs}
+    have = [r for r, found in agents.items() if found]
     if not have:
         return []
     if cache.is_file():
         rows = json.loads(cache.read_text())
-        if len(rows) == sum(len(list(r.glob(f"rpf_seed*/snapshots/{step}/agent.pt"))) for r in have):
+        if len(rows) == sum(map(len, agents.values())):
             return rows
     rows = value_calibration(agent_files(have, agent="rpf", milestone=step))
     cache.write_text(json.dumps(rows, indent=1) + "\n")

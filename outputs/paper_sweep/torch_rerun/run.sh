@@ -33,10 +33,7 @@ NAMES=$(for d in "$RUNS"/*_seeds*/; do test -d "$d" && basename "$d"; done)  # e
 start() {  # name agent seeds
   name=$1; agent=$2; seeds=$3
   if pgrep -f "hydra.run.dir=$RUNS/$name\$" >/dev/null; then echo "$name already running"; return; fi
-  seeds_in=("$RUNS/$name"/*_seed*)
-  if [ -d "${seeds_in[0]}" ] && [ "$(latest "${seeds_in[@]}")" = "$(printf 'step_%012d' "$LAST")" ]; then
-    echo "$name has ended (its checkpoints are at step $LAST)"; return
-  fi
+  if at_end "$name"; then echo "$name has ended (its checkpoints are at step $LAST)"; return; fi
   mkdir -p "$RUNS/$name"
   (cd "$CODE" && PYTHONPATH=$CODE OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 nohup nice -n 5 "$PY" scripts/train.py \
     experiment=paper agent=$agent "training.seeds=[$seeds]" training.checkpoint_interval=${CKPT:-10000} \
@@ -46,6 +43,11 @@ start() {  # name agent seeds
 
 latest() {  # the newest checkpoint of every seed folder given, if they all agree, else nothing
   cat "${@/%//checkpoint/LATEST}" 2>/dev/null | sort -u | awk 'END { if (NR == 1) print }'
+}
+
+at_end() {  # name: every seed folder of the run folder has its newest checkpoint at the last kept step
+  local seeds_in=("$RUNS/$1"/*_seed*)
+  [ -d "${seeds_in[0]}" ] && [ "$(latest "${seeds_in[@]}")" = "$(printf 'step_%012d' "$LAST")" ]
 }
 
 case "$1" in
@@ -69,10 +71,8 @@ case "$1" in
     run=$2; seeds=$3
     test -n "$seeds" || { echo "usage: bash run.sh after RUN SEEDS"; exit 2; }
     while pgrep -f "hydra.run.dir=$RUNS/$run\$" >/dev/null; do sleep 30; done
-    seeds_in=("$RUNS/$run"/*_seed*)
-    if [ "$(latest "${seeds_in[@]}")" = "$(printf 'step_%012d' "$LAST")" ]; then
-      date; bash "$0" start-dqn "$seeds"
-    else echo "$run stopped before step $LAST: $(latest "${seeds_in[@]}")"; exit 1; fi ;;
+    if at_end "$run"; then date; bash "$0" start-dqn "$seeds"
+    else echo "$run stopped before step $LAST: $(latest "$RUNS/$run"/*_seed*)"; exit 1; fi ;;
   sync)
     for name in $NAMES; do
       for d in "$RUNS/$name"/*_seed*/; do
@@ -133,13 +133,10 @@ case "$1" in
     "$PY" "$HERE/goal_actions.py" "$RUNS"/*/*_seed*/snapshots/$step/agent.pt > "$out/goal_actions.txt" ;;
   finalize)
     cd "$REPO"
-    for name in $NAMES; do
-      seeds_in=("$RUNS/$name"/*_seed*)
-      [ "$(latest "${seeds_in[@]}")" = "$(printf 'step_%012d' "$LAST")" ] || { echo "$name is not at $LAST"; exit 1; }
-    done
+    for name in $NAMES; do at_end "$name" || { echo "$name is not at $LAST"; exit 1; }; done
     [ "$(ls -d "$RUNS"/*/*_seed*/ | wc -l)" -eq 10 ] || { echo "not ten seed folders in $RUNS"; exit 1; }
-    bash "$HERE/run.sh" sync
-    test -f "$HERE/milestones/$LAST/claims.md" || bash "$HERE/run.sh" milestone $LAST
+    bash "$0" sync
+    test -f "$HERE/milestones/$LAST/claims.md" || bash "$0" milestone $LAST
     old=outputs/paper_sweep/xavier_normal_3M
     if ! test -d $old; then  # the xavier_normal sweep's 3M results, kept; benchmarks.md stays in outputs/paper
       git mv outputs/paper $old && mkdir -p outputs/paper && git mv $old/benchmarks.md outputs/paper/

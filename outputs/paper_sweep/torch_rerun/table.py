@@ -50,8 +50,8 @@ def main(root: Path = HERE):
     # while run 3's own DQN is short of 3M, run 2's DQN stands beside it (the comparison until then)
     run2_dqn = (iso.load(HERE / "run2", "dqn", SEEDS) if dqn_root == root == HERE and not all(
         3_000_000 in data["DQN"].get(s, {}) for s in SEEDS) else None)
-    cols = list(data) + (["DQN (run 2)"] if run2_dqn else [])
     shown = dict(data, **({"DQN (run 2)": run2_dqn} if run2_dqn else {}))
+    cols = list(shown)
     steps = sorted({k for v in shown.values() for s in v.values() for k in s})
     lines = ["Each cell: time-outs / Q at the first decision minus the return from it / share of decisions with Q > 1 "
              "/ mean test return, as ranges over the seeds evaluated at that step (their number in brackets; 100 test "
