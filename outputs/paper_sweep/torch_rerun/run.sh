@@ -28,7 +28,7 @@ REPO=${REPO:-$(git -C "$HERE" rev-parse --show-toplevel)}
 PY=${PY:-$REPO/.venv/bin/python}
 SNAP=${SNAP:-'[500000,1000000,1500000,2000000,2100000,2200000,2300000,2400000,2500000,2600000,2700000,2800000,2900000,3000000]'}
 LAST=$(echo "$SNAP" | tr -d '[]' | tr ',' '\n' | tail -n 1)  # the last kept step: the end of the run
-NAMES=$(for d in "$RUNS"/*_seeds*/; do test -d "$d" && basename "$d"; done)  # every run folder (a population each)
+NAMES=$(for d in "$RUNS"/*_seeds*/; do if test -d "$d"; then basename "$d"; fi; done)  # every run folder (a population each)
 
 start() {  # name agent seeds
   name=$1; agent=$2; seeds=$3
@@ -143,6 +143,9 @@ case "$1" in
     fi
     "$PY" scripts/reproduce.py evaluate --sweep-dir "$RUNS" --min-step $LAST
     "$PY" scripts/reproduce.py summarize --sweep-dir "$RUNS" --out outputs/paper --min-step $LAST
+    rm -rf outputs/paper/milestones  # summarize's per-milestone summaries: this folder's milestones/ has them
+    mkdir -p outputs/paper/evaluations  # each seed's final evaluation, as the old folder's (claim 3's fallback reads it)
+    for d in "$RUNS"/*/*_seed*/; do cp "$d/evaluation.json" "outputs/paper/evaluations/$(basename "$d").json"; done
     "$PY" scripts/reproduce.py report --out outputs/paper --beside "xavier_normal=$old"
     "$PY" scripts/reproduce.py stop-rule "$RUNS" --json outputs/paper/stop_point.json > outputs/paper/stop_point.txt
     "$PY" scripts/reproduce.py fallback outputs/paper/evaluations > outputs/paper/fallback.txt
