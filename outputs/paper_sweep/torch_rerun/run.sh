@@ -5,8 +5,10 @@
 # (start-rpf, also its resume): RPF alone as seeds 0-2 and 3-4 from step 0; DQN (start-dqn) on the cores RPF frees.
 # (RUNS, CODE, REPO, PY, SNAP, CKPT and EXTRA, more overrides, may be set in the environment: a tiny trial of this script)
 #   bash run.sh start   # start, or resume from each run's newest checkpoint (training.resume=true)
-#   bash run.sh sync    # copy each seed's metrics.csv, train_log.csv and kept agents' evaluations here; remake table.md
+#   bash run.sh sync    # copy each seed's metrics.csv, train_log.csv, kept agents' evaluations (and, once its run has
+#                       # ended, its final agent, agents/RUN/SEED.pt) here; remake table.md
 #   bash run.sh status  # each run's progress line and its seeds' last evaluation step
+#   bash run.sh restore # a new machine: each ended run's folder rebuilt from the final agents sync keeps in agents/
 #   bash run.sh evaluate-loop &  # evaluate each kept agent (reproduce.py evaluate --milestone) as it appears
 #   bash run.sh milestone STEP   # the milestone's claims table, summary, figures, fallback, calibration here
 #   bash run.sh start-rpf  # run 3: RPF alone, split into seeds 0-2 and 3-4 from the start (a run that has ended is
@@ -83,9 +85,26 @@ case "$1" in
           test -f "$e" || continue; k=$(basename "$(dirname "$e")"); mkdir -p "$HERE/$s/evaluations"
           cp "$e" "$HERE/$s/evaluations/$k.json"
         done
+        if at_end "$name"; then  # a run that has ended: its seeds' final agents too (restore rebuilds the run from them)
+          mkdir -p "$HERE/agents/$name"; cp "$d/agent.pt" "$HERE/agents/$name/$s.pt"
+        fi
       done
     done
     (cd "$HERE" && "$PY" table.py > /dev/null) ;;
+  restore)  # a new machine: rebuild each ended run's folder in RUNS from the agents sync kept (agents/RUN/SEED.pt),
+    # enough for start/after (the checkpoint's LATEST names the last step) and finalize (agent, metrics, the last
+    # kept agent's evaluation); a seed folder already there is left alone
+    for a in "$HERE"/agents/*/*.pt; do
+      test -f "$a" || continue
+      name=$(basename "$(dirname "$a")"); s=$(basename "$a" .pt); d=$RUNS/$name/$s
+      if test -e "$d"; then echo "$d is there: left alone"; continue; fi
+      mkdir -p "$d/checkpoint" "$d/snapshots/$LAST"
+      cp "$a" "$d/agent.pt"; cp "$a" "$d/snapshots/$LAST/agent.pt"
+      for f in metrics.csv train_log.csv; do cp "$HERE/$s/$f" "$d/"; done
+      if test -f "$HERE/$s/evaluations/$LAST.json"; then cp "$HERE/$s/evaluations/$LAST.json" "$d/snapshots/$LAST/evaluation.json"; fi
+      printf 'step_%012d\n' "$LAST" > "$d/checkpoint/LATEST"
+      echo "restored $d from $a"
+    done ;;
   status)
     for name in $NAMES; do
       printf '%s: ' "$name"; tail -c 3000 "$RUNS/$name.log" 2>/dev/null | tr '\r' '\n' | grep -a 'step/s' | tail -n 1 | cut -c1-100
@@ -153,5 +172,5 @@ case "$1" in
     "$PY" "$HERE/goal_actions.py" "$RUNS"/*/*_seed*/agent.pt > outputs/paper/goal_actions.txt
     echo "left to do by hand (FINALIZE.md 4-6): outputs/paper/README.md, the README claims table, the links into"
     echo "the old folder (grep -rn 'outputs/paper/' README.md outputs rpf_torchrl tests), make test" ;;
-  *) echo "usage: bash run.sh start|start-rpf|start-dqn|after RUN SEEDS|sync|status|evaluate-loop|milestone STEP|finalize"; exit 2 ;;
+  *) echo "usage: bash run.sh start|start-rpf|start-dqn|after RUN SEEDS|sync|restore|status|evaluate-loop|milestone STEP|finalize"; exit 2 ;;
 esac
