@@ -30,6 +30,7 @@ REPO=${REPO:-$(git -C "$HERE" rev-parse --show-toplevel)}
 PY=${PY:-$REPO/.venv/bin/python}
 SNAP=${SNAP:-'[500000,1000000,1500000,2000000,2100000,2200000,2300000,2400000,2500000,2600000,2700000,2800000,2900000,3000000]'}
 LAST=$(echo "$SNAP" | tr -d '[]' | tr ',' '\n' | tail -n 1)  # the last kept step: the end of the run
+LAST_CKPT=$(printf 'step_%012d' "$LAST")  # its checkpoint's name, as a run's checkpoint/LATEST gives it
 NAMES=$(for d in "$RUNS"/*_seeds*/; do if test -d "$d"; then basename "$d"; fi; done)  # every run folder (a population each)
 
 start() {  # name agent seeds
@@ -49,7 +50,7 @@ latest() {  # the newest checkpoint of every seed folder given, if they all agre
 
 at_end() {  # name: every seed folder of the run folder has its newest checkpoint at the last kept step
   local seeds_in=("$RUNS/$1"/*_seed*)
-  [ -d "${seeds_in[0]}" ] && [ "$(latest "${seeds_in[@]}")" = "$(printf 'step_%012d' "$LAST")" ]
+  [ -d "${seeds_in[0]}" ] && [ "$(latest "${seeds_in[@]}")" = "$LAST_CKPT" ]
 }
 
 case "$1" in
@@ -77,6 +78,7 @@ case "$1" in
     else echo "$run stopped before step $LAST: $(latest "$RUNS/$run"/*_seed*)"; exit 1; fi ;;
   sync)
     for name in $NAMES; do
+      ended=false; if at_end "$name"; then ended=true; fi
       for d in "$RUNS/$name"/*_seed*/; do
         test -d "$d" || continue  # a run just started: no seed folder yet
         s=$(basename "$d"); mkdir -p "$HERE/$s"
@@ -85,7 +87,7 @@ case "$1" in
           test -f "$e" || continue; k=$(basename "$(dirname "$e")"); mkdir -p "$HERE/$s/evaluations"
           cp "$e" "$HERE/$s/evaluations/$k.json"
         done
-        if at_end "$name"; then  # a run that has ended: its seeds' final agents too (restore rebuilds the run from them)
+        if $ended; then  # a run that has ended: its seeds' final agents too (restore rebuilds the run from them)
           mkdir -p "$HERE/agents/$name"; cp "$d/agent.pt" "$HERE/agents/$name/$s.pt"
         fi
       done
@@ -102,7 +104,7 @@ case "$1" in
       cp "$a" "$d/agent.pt"; cp "$a" "$d/snapshots/$LAST/agent.pt"
       for f in metrics.csv train_log.csv; do cp "$HERE/$s/$f" "$d/"; done
       if test -f "$HERE/$s/evaluations/$LAST.json"; then cp "$HERE/$s/evaluations/$LAST.json" "$d/snapshots/$LAST/evaluation.json"; fi
-      printf 'step_%012d\n' "$LAST" > "$d/checkpoint/LATEST"
+      echo "$LAST_CKPT" > "$d/checkpoint/LATEST"
       echo "restored $d from $a"
     done ;;
   status)
