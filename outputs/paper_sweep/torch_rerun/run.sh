@@ -95,7 +95,8 @@ case "$1" in
     (cd "$HERE" && "$PY" table.py > /dev/null) ;;
   restore)  # a new machine: rebuild each ended run's folder in RUNS from the agents sync kept (agents/RUN/SEED.pt),
     # enough for start/after (the checkpoint's LATEST names the last step) and finalize (agent, metrics, the last
-    # kept agent's evaluation); a seed folder already there is left alone
+    # kept agent's evaluation, also as the final agent's, so that evaluate does not redo it on another CPU); a seed
+    # folder already there is left alone
     for a in "$HERE"/agents/*/*.pt; do
       test -f "$a" || continue
       name=$(basename "$(dirname "$a")"); s=$(basename "$a" .pt); d=$RUNS/$name/$s
@@ -103,7 +104,9 @@ case "$1" in
       mkdir -p "$d/checkpoint" "$d/snapshots/$LAST"
       cp "$a" "$d/agent.pt"; cp "$a" "$d/snapshots/$LAST/agent.pt"
       for f in metrics.csv train_log.csv; do cp "$HERE/$s/$f" "$d/"; done
-      if test -f "$HERE/$s/evaluations/$LAST.json"; then cp "$HERE/$s/evaluations/$LAST.json" "$d/snapshots/$LAST/evaluation.json"; fi
+      if test -f "$HERE/$s/evaluations/$LAST.json"; then  # the last kept agent is the final one: its evaluation is both
+        cp "$HERE/$s/evaluations/$LAST.json" "$d/snapshots/$LAST/evaluation.json"; cp "$HERE/$s/evaluations/$LAST.json" "$d/evaluation.json"
+      fi
       echo "$LAST_CKPT" > "$d/checkpoint/LATEST"
       echo "restored $d from $a"
     done ;;
