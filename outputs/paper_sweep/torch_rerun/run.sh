@@ -164,6 +164,7 @@ case "$1" in
     old=outputs/paper_sweep/xavier_normal_3M
     if ! test -d $old; then  # the xavier_normal sweep's 3M results, kept; benchmarks.md stays in outputs/paper
       git mv outputs/paper $old && mkdir -p outputs/paper && git mv $old/benchmarks.md outputs/paper/
+      "$PY" "$HERE/relink.py" outputs/paper $old --stayed benchmarks.md  # its links, one folder deeper now
     fi
     "$PY" scripts/reproduce.py evaluate --sweep-dir "$RUNS" --min-step $LAST
     "$PY" scripts/reproduce.py summarize --sweep-dir "$RUNS" --out outputs/paper --min-step $LAST
