@@ -18,7 +18,8 @@
 
 Milestones: runs trained with `training.snapshot_steps=[...]` keep `<run>/snapshots/<step>/agent.pt`;
 `evaluate` evaluates them too (`evaluation.json` beside each) and `summarize` writes one summary per
-milestone into `<out>/milestones/<step>/`; `--milestone STEP` does only that one.
+milestone into `<out>/milestones/<step>/`; `--milestone STEP` does only that one, `--final-only` none
+(the final agents only).
 
 `train` runs `scripts/train.py -m experiment=paper training.seeds=[0,1,2,3,4] agent=rpf,dqn` with the
 joblib launcher: one population of the 5 seeds per agent, the two side by side (`--separate`: one job
@@ -60,6 +61,8 @@ def main(argv=None):
                    help="evaluate/summarize: only runs at this step or later (leave unfinished runs out)")
     p.add_argument("--milestone", type=int, default=None,
                    help="evaluate/summarize/analyses: only the snapshots of this step (<run>/snapshots/STEP/)")
+    p.add_argument("--final-only", action="store_true",
+                   help="evaluate/summarize: the runs' final agents only, not the snapshots kept on the way (milestones)")
     p.add_argument("--agent", default=None, help="analyses: only agents of this kind (rpf, dqn)")
     p.add_argument("--cv-safe", type=float, nargs="+", default=[0.1, 0.15, 0.2, 0.25, 0.3], help="thresholds: c_v^safe values")
     p.add_argument("--inits", nargs="+", default=["keras", "xavier_normal", "torch"], help="prior-spread: network inits")
@@ -74,6 +77,8 @@ def main(argv=None):
                    help="train: extra Hydra overrides, e.g. training.num_envs=4; analyses: the folders or agent files "
                         "to analyse (default: --sweep-dir)")
     a = p.parse_intermixed_args(argv)
+    if a.final_only and a.milestone is not None:
+        p.error("--final-only (the final agents) and --milestone (one step's snapshots) exclude each other")
     if a.stage == "train":
         seeds = f"seed={a.seeds}" if a.separate else f"training.seeds=[{a.seeds}]"
         cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "-m", "experiment=paper",
@@ -97,7 +102,8 @@ def main(argv=None):
         return
     try:
         if a.stage == "evaluate":
-            evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step, force=a.force, milestone=a.milestone)
+            evaluate_runs(a.sweep_dir, episodes=a.episodes, min_step=a.min_step, force=a.force, milestone=a.milestone,
+                          milestones=not a.final_only)
         elif a.stage == "report":
             try:
                 beside = parse_groups(a.beside, what="--beside") if a.beside else None
@@ -111,7 +117,8 @@ def main(argv=None):
                 summary = summarize(a.sweep_dir, a.out, min_step=a.min_step)
                 print(f"wrote {a.out}/summary.json (scale: {summary['scale']})")
             try:
-                for step, summary in summarize_milestones(a.sweep_dir, a.out, milestone=a.milestone).items():
+                milestones = {} if a.final_only else summarize_milestones(a.sweep_dir, a.out, milestone=a.milestone)
+                for step, summary in milestones.items():
                     print(f"wrote {a.out}/milestones/{step}/summary.json (scale: {summary['scale']})")
             except (FileNotFoundError, ValueError) as e:  # an asked-for milestone missing or not evaluated
                 raise SystemExit(f"error: {e}") from None

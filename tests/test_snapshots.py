@@ -126,3 +126,23 @@ def test_the_cli_evaluates_and_summarises_one_milestone(runs, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["summarize", "--sweep-dir", sweep, "--out", str(tmp_path), "--milestone", "450"])
     assert str(e.value).startswith("error: no snapshots/450/agent.pt under") and "\n" not in str(e.value)
+
+
+def test_the_cli_leaves_the_milestones_out_with_final_only(runs, tmp_path, capsys):
+    import shutil
+
+    main = _reproduce_main()
+    sweep = tmp_path / "sweep"
+    shutil.copytree(runs / "sweep", sweep, ignore=shutil.ignore_patterns("evaluation.*"))
+    main(["evaluate", "--sweep-dir", str(sweep), "--final-only"])
+    assert (sweep / "rpf_seed0" / "evaluation.json").exists()
+    assert not list((sweep / "rpf_seed0" / "snapshots").rglob("evaluation.json"))  # no snapshot evaluated
+    main(["evaluate", "--sweep-dir", str(sweep)])  # without it: the snapshots too
+    assert len(list((sweep / "rpf_seed0" / "snapshots").rglob("evaluation.json"))) == 2
+    out = tmp_path / "out"
+    main(["summarize", "--sweep-dir", str(sweep), "--out", str(out), "--final-only"])
+    assert (out / "summary.json").exists() and not (out / "milestones").exists()
+    assert "milestones/" not in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["summarize", "--sweep-dir", str(sweep), "--out", str(out), "--final-only", "--milestone", "150"])
+    assert "--final-only (the final agents) and --milestone (one step's snapshots) exclude each other" in capsys.readouterr().err

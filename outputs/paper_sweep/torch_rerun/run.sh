@@ -167,8 +167,7 @@ case "$1" in
       "$PY" "$HERE/relink.py" outputs/paper $old --stayed benchmarks.md  # its links, one folder deeper now
     fi
     "$PY" scripts/reproduce.py evaluate --sweep-dir "$RUNS" --min-step $LAST
-    "$PY" scripts/reproduce.py summarize --sweep-dir "$RUNS" --out outputs/paper --min-step $LAST
-    rm -rf outputs/paper/milestones  # summarize's per-milestone summaries: this folder's milestones/ has them
+    "$PY" scripts/reproduce.py summarize --sweep-dir "$RUNS" --out outputs/paper --min-step $LAST --final-only
     mkdir -p outputs/paper/evaluations  # each seed's final evaluation, as the old folder's (claim 3's fallback reads it)
     for d in "$RUNS"/*/*_seed*/; do cp "$d/evaluation.json" "outputs/paper/evaluations/$(basename "$d").json"; done
     "$PY" scripts/reproduce.py report --out outputs/paper --beside "xavier_normal=$old"
