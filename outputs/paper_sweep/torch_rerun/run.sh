@@ -6,7 +6,8 @@
 # (RUNS, CODE, REPO, PY, SNAP, CKPT and EXTRA, more overrides, may be set in the environment: a tiny trial of this script)
 #   bash run.sh start   # start, or resume from each run's newest checkpoint (training.resume=true)
 #   bash run.sh sync    # copy each seed's metrics.csv, train_log.csv, kept agents' evaluations (and, once its run has
-#                       # ended, its final agent, agents/RUN/SEED.pt) here; remake table.md
+#                       # ended, its final agent, agents/RUN/SEED.pt; until then its newest kept agent,
+#                       # kept_agents/SEED.pt) here; remake table.md
 #   bash run.sh status  # each run's progress line and its seeds' last evaluation step
 #   bash run.sh restore # a new machine: each ended run's folder rebuilt from the final agents sync keeps in agents/
 #   bash run.sh evaluate-loop &  # evaluate each kept agent (reproduce.py evaluate --milestone) as it appears
@@ -88,7 +89,10 @@ case "$1" in
           cp "$e" "$HERE/$s/evaluations/$k.json"
         done
         if $ended; then  # a run that has ended: its seeds' final agents too (restore rebuilds the run from them)
-          mkdir -p "$HERE/agents/$name"; cp "$d/agent.pt" "$HERE/agents/$name/$s.pt"
+          mkdir -p "$HERE/agents/$name"; cp "$d/agent.pt" "$HERE/agents/$name/$s.pt"; rm -f "$HERE/kept_agents/$s.pt"
+        else  # one still going: its newest kept agent (32 KB for DQN), evaluable if the machine is lost
+          k=$(ls -d "$d"/snapshots/*/ 2>/dev/null | sort -V | tail -n 1)
+          if test -n "$k" && test -f "$k/agent.pt"; then mkdir -p "$HERE/kept_agents"; cp "$k/agent.pt" "$HERE/kept_agents/$s.pt"; fi
         fi
       done
     done
