@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 
 import pytest
 import torch
@@ -129,8 +130,6 @@ def test_the_cli_evaluates_and_summarises_one_milestone(runs, tmp_path, capsys):
 
 
 def test_the_cli_leaves_the_milestones_out_with_final_only(runs, tmp_path, capsys):
-    import shutil
-
     main = _reproduce_main()
     sweep = tmp_path / "sweep"
     shutil.copytree(runs / "sweep", sweep, ignore=shutil.ignore_patterns("evaluation.*"))

@@ -2,11 +2,11 @@
 
     python relink.py OLD NEW [--stayed NAME ...]   # run from the repository root, after `git mv OLD NEW`
 
-Every relative link in NEW's Markdown files (outside code blocks) is rewritten to reach the same file as before: a target inside OLD now lies inside NEW,
-unless it is one of the --stayed names (files moved back into OLD, such as benchmarks.md). The other Markdown
-files' links into OLD are listed, not rewritten: whether the README's links to outputs/paper should reach the new
-folder or the old one is decided by hand. Prints each change; the link checker in tests/test_readme.py then says
-whether everything resolves.
+Every relative link in NEW's Markdown files (outside code blocks) is rewritten to reach the same file as before:
+a target inside OLD now lies inside NEW, unless it is one of the --stayed names (files moved back into OLD, such
+as benchmarks.md). Prints each change. The other files' links into OLD are left to a decision by hand (the
+README's links to outputs/paper: the new folder or the old one); the link checker names each of them:
+`python -m pytest tests/test_readme.py -k resolves`.
 """
 from __future__ import annotations
 
@@ -76,15 +76,6 @@ def main() -> None:
         old_dir = old / md.parent.relative_to(new)
         for a, b in relink_file(md, old_dir, old, new, stayed):
             print(f"{md.relative_to(root)}: {a} -> {b}")
-    outside = [md for md in sorted(root.rglob("*.md")) if not md.is_relative_to(new)
-               and not any(part.startswith(".") for part in md.relative_to(root).parts)]
-    for md in outside:
-        for target in LINK.findall(FENCE.sub("", md.read_text())):
-            path = target.partition("#")[0]
-            if path and not re.match(r"[a-z]+:", target):
-                was = Path(os.path.normpath(md.parent / path))
-                if was.is_relative_to(old) and str(was.relative_to(old)) not in stayed and not was.exists():
-                    print(f"{md.relative_to(root)}: {target} points into {args.old}, which moved (by hand)")
 
 
 if __name__ == "__main__":
